@@ -1,0 +1,45 @@
+# The two commands a fresh machine needs (Python 3.11 on PATH):
+#   make run    set up the runtime environment and start the edge service
+#   make test   set up the full environment (trainer, peers, dev tools) and run every check
+PY ?= $(shell command -v python3.11 || command -v python3)
+VENV ?= .venv
+BIN := $(VENV)/bin
+# The CPU build of PyTorch; any other spec pulls a multi-GB CUDA build.
+TORCH_SPEC ?= torch==2.13.0
+
+.PHONY: run test lint typecheck pytest clean-venv default-archive
+
+$(BIN)/python:
+	$(PY) -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+
+$(VENV)/.runtime: pyproject.toml | $(BIN)/python
+	$(BIN)/pip install --quiet -e .
+	touch $@
+
+$(VENV)/.full: pyproject.toml | $(BIN)/python
+	$(BIN)/pip install --quiet "$(TORCH_SPEC)"
+	$(BIN)/pip install --quiet -e '.[train,peers,dev]'
+	touch $@ $(VENV)/.runtime
+
+run: $(VENV)/.runtime
+	$(BIN)/apo-morl sim run --controller scripted --episodes 3 --seed 1000
+
+test: $(VENV)/.full lint typecheck pytest
+
+lint: $(VENV)/.full
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+
+typecheck: $(VENV)/.full
+	$(BIN)/mypy
+
+pytest: $(VENV)/.full
+	$(BIN)/pytest -q
+
+default-archive: $(VENV)/.full
+	$(BIN)/apo-morl train --algo apo-morl --seed 0 --out runs/default
+	$(BIN)/apo-morl export runs/default --out policy_store/default_archive
+
+clean-venv:
+	rm -rf $(VENV)

@@ -1,0 +1,1 @@
+"""APO-MORL: the `apo-morl` command line that groups every package's commands."""

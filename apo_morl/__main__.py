@@ -1,0 +1,3 @@
+from apo_morl.cli import main
+
+main()

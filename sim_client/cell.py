@@ -1,0 +1,563 @@
+"""The sorting cell, driven tick by tick without Gymnasium.
+
+`Cell.step(action)` runs one 50 ms control tick: arrivals, the person, the belt,
+the camera, the pick-and-place controller, then `n_substeps` MuJoCo steps with
+the interpolated joint set points, and finally the KPIs. Parts are held by the
+pads' contact friction only; nothing is welded, constrained or teleported once
+it is on the belt.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Final
+
+import mujoco
+import numpy as np
+from numpy.typing import NDArray
+
+from sim_client import layout, specs
+from sim_client import person as person_mod
+from sim_client.config import SCENE_XML, CellConfig
+from sim_client.controller import Command, PickPlaceController, Sensed, Settings
+from sim_client.kpis import KpiAccumulator
+from sim_client.motion import ACCEL_LIMIT, JERK_LIMIT, JointInterpolator
+from sim_client.perception import Camera, Track
+
+Vec = NDArray[np.float64]
+
+ARM_JOINTS: Final = ("shoulder_pan", "shoulder_lift", "elbow", "wrist_1", "wrist_2", "wrist_3")
+#: Copper-loss coefficients R / (k_t G)^2 of the joint drives, W / (N m)^2.
+COPPER_LOSS: Final = np.array([0.012, 0.012, 0.012, 0.05, 0.05, 0.05])
+GRIPPER_PEAK_POWER: Final = 20.0  # W at 120 N (RG2 datasheet peak)
+BELT_DRAG: Final = 30.0  # N of belt drive resistance
+TORQUE_LIMIT: Final = np.array(specs.JOINT_TORQUE_LIMIT)
+#: Geoms whose distance to the person is the separation.
+SEPARATION_GEOMS: Final = (
+    "upper_arm",
+    "elbow_joint",
+    "forearm",
+    "wrist1",
+    "wrist2",
+    "wrist3",
+    "gripper_housing",
+    "finger_right",
+    "finger_left",
+)
+OBJECT_CONTYPE: Final = 1
+OBJECT_CONAFFINITY: Final = 1 | 2 | 4 | 8 | 32
+PARTS_STATES: Final = ("queued", "belt", "held", "free", "placed", "misrouted", "dropped", "missed")
+
+
+@dataclass
+class Part:
+    """Ground truth of one part."""
+
+    index: int
+    type_index: int
+    state: str = "queued"
+    arrival: float = math.inf
+    spawn_x: float = 0.0
+    spawn_yaw: float = 0.0
+    free_since: float = 0.0
+    target: tuple[str, int] | None = None  # (station, slot) it was released at
+
+    @property
+    def spec(self) -> specs.ObjectType:
+        return specs.OBJECT_TYPES[self.type_index]
+
+
+@dataclass
+class TickResult:
+    reward: NDArray[np.float64]
+    scores: NDArray[np.float64]
+    terminated: bool
+    truncated: bool
+
+
+class Cell:
+    """The MuJoCo sorting cell with its controller, sensing and KPIs."""
+
+    def __init__(self, config: CellConfig | None = None) -> None:
+        self.cfg = cfg = config or CellConfig()
+        m = mujoco.MjModel.from_xml_path(str(SCENE_XML))
+        m.opt.timestep = cfg.sim_dt
+        if cfg.sleep:
+            m.opt.enableflags |= int(mujoco.mjtEnableBit.mjENBL_SLEEP)
+        self.model = m
+        self.data = mujoco.MjData(m)
+        self.n_sub = cfg.n_substeps
+        # Name lookups, once.
+        self._arm_qadr = np.array([m.joint(j).qposadr[0] for j in ARM_JOINTS])
+        self._arm_vadr = np.array([m.joint(j).dofadr[0] for j in ARM_JOINTS])
+        self._finger_q = [m.joint(j).qposadr[0] for j in ("finger_right", "finger_left")]
+        self._finger_v = [m.joint(j).dofadr[0] for j in ("finger_right", "finger_left")]
+        self._jaw_act = m.actuator("jaw").id
+        self._belt_q = m.joint("belt").qposadr[0]
+        self._belt_v = m.joint("belt").dofadr[0]
+        self._tcp = m.site("tcp").id
+        self._base_z = specs.BASE_HEIGHT
+        self._person_mocap = m.body_mocapid[m.body("person").id]
+        self._person_geom = m.geom("person").id
+        self._sep_geoms = [m.geom(g).id for g in SEPARATION_GEOMS]
+        self._obj_body = [m.body(f"obj_{i}").id for i in range(specs.N_OBJECTS)]
+        self._obj_geom = [m.geom(f"obj_{i}").id for i in range(specs.N_OBJECTS)]
+        self._obj_qadr = [m.jnt_qposadr[m.body_jntadr[b]] for b in self._obj_body]
+        self._obj_vadr = [m.jnt_dofadr[m.body_jntadr[b]] for b in self._obj_body]
+        self._park = [m.body_pos[b].copy() for b in self._obj_body]
+        self._kp = m.actuator_gainprm[:6, 0].copy()
+        self._kv = -m.actuator_biasprm[:6, 2].copy()
+        self._env_geoms = {m.geom(n).id for n in ("belt", "table_high", "table_medium", "table_low", "table_reject")}
+        self._env_geoms |= {i for i in range(m.ngeom) if m.geom_bodyid[i] == 0}
+        self._pad_geoms = {i for i in range(m.ngeom) if m.geom(i).name.startswith("pad_")}
+        sensor_names = [m.sensor(i).name for i in range(m.nsensor)]
+        adr = {n: int(m.sensor_adr[i]) for i, n in enumerate(sensor_names)}
+        self._s_tau = slice(adr["tau_shoulder_pan"], adr["tau_shoulder_pan"] + 6)
+        self._s_qd = slice(adr["qd_shoulder_pan"], adr["qd_shoulder_pan"] + 6)
+        self._s_fj = slice(adr["f_jaw"], adr["f_jaw"] + 1)
+        self._s_vj = slice(adr["v_finger_right"], adr["v_finger_right"] + 2)
+        self._s_col = slice(adr["c_shoulder"], adr["c_gripper_person"] + 1)
+        self._col_names = sensor_names[sensor_names.index("c_shoulder") :]
+        # Per-tick buffers.
+        n = self.n_sub
+        self._times = (np.arange(n) + 1) * cfg.sim_dt
+        self._sp_pos = np.zeros((n, 6))
+        self._sp_vel = np.zeros((n, 6))
+        self._sp_acc = np.zeros((n, 6))
+        self._rec = np.zeros((n, m.nsensordata))
+        self._ctrl_all = np.zeros((n, 7))
+        self._kv_kp = self._kv / self._kp
+        # Views into MjData, fetched once (its buffers never move).
+        d = self.data
+        self._qpos, self._qvel, self._ctrl, self._sensordata = d.qpos, d.qvel, d.ctrl, d.sensordata
+        self._acc_buf = np.zeros((n + 1, 6))
+        self._obs_slices = {f.name: layout.OBSERVATION.slice(f.name) for f in layout.OBSERVATION.fields}
+        self._is_obj_geom = np.zeros(m.ngeom, dtype=bool)
+        self._is_env_geom = np.zeros(m.ngeom, dtype=bool)
+        self._dist_fromto = np.zeros(6)
+        self._is_obj_geom[self._obj_geom] = True
+        self._is_env_geom[list(self._env_geoms)] = True
+        self.interp = JointInterpolator()
+        self.controller = PickPlaceController(cfg.ctrl_dt)
+        self.weights = np.full(layout.N_OBJECTIVES, 1.0 / layout.N_OBJECTIVES)
+        self.reset(0)
+
+    # --- episode -----------------------------------------------------------------
+    def reset(self, seed: int, weights: Vec | None = None) -> None:
+        """Start a new episode; everything random is drawn from `seed`."""
+        cfg, m, d = self.cfg, self.model, self.data
+        if weights is not None:
+            self.set_weights(weights)
+        streams = np.random.SeedSequence(seed).spawn(5)
+        rng_arrival, rng_person, rng_belt, rng_noise, rng_pose = (np.random.default_rng(s) for s in streams)
+        mujoco.mj_resetData(m, d)
+        self.parts = [Part(i, t) for i, t in enumerate(specs.OBJECT_BODY_TYPES)]
+        order = rng_arrival.permutation(specs.N_OBJECTS)
+        gaps = rng_arrival.exponential(1.0 / cfg.arrival_rate, size=specs.N_OBJECTS)
+        for i, t in zip(order, np.cumsum(gaps), strict=True):
+            p = self.parts[int(i)]
+            p.arrival = float(t)
+            p.spawn_x = float(rng_pose.uniform(-0.06, 0.06))
+            p.spawn_yaw = float(rng_pose.uniform(-math.pi / 2, math.pi / 2))
+        self._queue = sorted(self.parts, key=lambda p: p.arrival)
+        for i in range(specs.N_OBJECTS):
+            self._park_part(i)
+        self.person = person_mod.Person(
+            person_mod.schedule(rng_person, cfg.person_mean_interval, cfg.time_cap) if cfg.person_enabled else []
+        )
+        self._rng_belt = rng_belt
+        self.camera = Camera(rng_noise, cfg.sensor_noise, cfg.yaw_noise_deg)
+        self.tracks: dict[int, Track] = {}
+        # Arm at the ready pose, jaws open.
+        q0 = self.controller.q_ready
+        d.qpos[self._arm_qadr] = q0
+        d.ctrl[:6] = q0
+        for j in self._finger_q:
+            d.qpos[j] = 0.045
+        d.ctrl[6] = 0.09
+        d.mocap_pos[self._person_mocap] = (*person_mod.Person.PARKED, 0.0)
+        self.controller.reset()
+        self.interp.reset(q0)
+        self.belt_set = 0.3
+        self.belt_speed = 0.3
+        self.belt_disturbance = 0.0
+        self.belt_travel = 0.0
+        self.time = 0.0
+        self.steps = 0
+        self.kpi = KpiAccumulator(n_parts=specs.N_OBJECTS)
+        self._prev_scores = np.zeros(layout.N_OBJECTIVES)
+        self._col_active = np.zeros(self._s_col.stop - self._s_col.start, dtype=bool)
+        self._jaw_sp = 0.09
+        self._last_cmd: Command | None = None
+        self._grip_force = 40.0
+        self.person_separation = 3.0
+        self.person_radius = 3.0
+        self.tcp_speed = 0.0
+        self._last_acc = np.zeros(6)
+        self.protective_stop = False
+        self._belt_held = False
+        mujoco.mj_forward(m, d)
+
+    def set_weights(self, weights: Vec) -> None:
+        """Preference weights shown in the observation (may change mid-episode)."""
+        w = np.asarray(weights, dtype=np.float64)
+        if w.shape != (layout.N_OBJECTIVES,) or not np.all(np.isfinite(w)) or np.any(w < 0) or w.sum() <= 0:
+            raise ValueError(f"weights must be {layout.N_OBJECTIVES} finite non-negative values with a positive sum")
+        self.weights = w / w.sum()
+
+    # --- parts -------------------------------------------------------------------
+    def _park_part(self, i: int) -> None:
+        m, d = self.model, self.data
+        b, g = self._obj_body[i], self._obj_geom[i]
+        m.geom_contype[g] = m.geom_conaffinity[g] = 0
+        m.body_contype[b] = m.body_conaffinity[b] = 0
+        m.body_gravcomp[b] = 1.0
+        a = self._obj_qadr[i]
+        d.qpos[a : a + 3] = self._park[i]
+        d.qpos[a + 3 : a + 7] = (1.0, 0.0, 0.0, 0.0)
+        va = self._obj_vadr[i]
+        d.qvel[va : va + 6] = 0.0
+
+    def _spawn_part(self, p: Part) -> None:
+        m, d = self.model, self.data
+        b, g = self._obj_body[p.index], self._obj_geom[p.index]
+        m.geom_contype[g] = m.body_contype[b] = OBJECT_CONTYPE
+        m.geom_conaffinity[g] = m.body_conaffinity[b] = OBJECT_CONAFFINITY
+        m.body_gravcomp[b] = 0.0
+        a = self._obj_qadr[p.index]
+        h = p.spec.dims[2] / 2
+        d.qpos[a : a + 3] = (specs.BELT_X + p.spawn_x, specs.BELT_Y_ENTRY, self._base_z + h + 0.0005)
+        half = p.spawn_yaw / 2
+        d.qpos[a + 3 : a + 7] = (math.cos(half), 0.0, 0.0, math.sin(half))
+        va = self._obj_vadr[p.index]
+        d.qvel[va : va + 6] = 0.0
+        d.qvel[va + 1] = self.belt_speed
+        p.state = "belt"
+
+    def part_pose(self, i: int) -> tuple[Vec, float, Vec]:
+        """Position (base frame), yaw about z and the rotation matrix of part i."""
+        d = self.data
+        b = self._obj_body[i]
+        pos = d.xpos[b] - np.array([0.0, 0.0, self._base_z])
+        rot = d.xmat[b].reshape(3, 3)
+        return pos, math.atan2(rot[1, 0], rot[0, 0]), rot
+
+    def _arrivals(self) -> None:
+        while self._queue and self._queue[0].arrival <= self.time:
+            # Keep the minimum spacing: wait while the last part is within it of the entry.
+            last = [p for p in self.parts if p.state == "belt"]
+            if any(self.part_pose(p.index)[0][1] < specs.BELT_Y_ENTRY + self.cfg.min_spacing for p in last):
+                return
+            self._spawn_part(self._queue.pop(0))
+
+    # --- one tick ----------------------------------------------------------------
+    def step(self, action: NDArray[Any], protective_stop: bool = False) -> TickResult:
+        """Advance 50 ms with a [-1, 1] action; returns the vector reward."""
+        cfg, m, d = self.cfg, self.model, self.data
+        phys = layout.action_to_physical(action)
+        settings = Settings.from_physical(phys)
+        self.protective_stop = protective_stop
+        self._arrivals()
+        self._update_person()
+        self._sense()
+        tcp = d.site_xpos[self._tcp] - np.array([0.0, 0.0, self._base_z])
+        fq = d.qpos[self._finger_q]
+        jaw_opening = float(fq[0] + fq[1])
+        fj = self._rec[-1, self._s_fj] if self.steps else np.zeros(2)
+        vj = d.qvel[self._finger_v]
+        sensed = Sensed(
+            t=self.time,
+            q_setpoint=self.interp.pos,
+            qd_setpoint=self.interp.vel,
+            tcp_pos=tcp,
+            jaw_opening=jaw_opening,
+            jaw_force=float(np.mean(np.abs(fj))),
+            jaw_speed=float(vj[0] + vj[1]),
+            belt_speed=self.belt_speed,
+            belt_travel=self.belt_travel,
+            tracks={i: tr for i, tr in self.tracks.items() if self.parts[i].state in ("belt", "held")},
+        )
+        was_stopped = self.controller.phase == "stopped"
+        cmd, ev = self.controller.tick(sensed, settings, self.interp, protective_stop)
+        if protective_stop and not was_stopped:
+            self.kpi.protective_stops += 1
+        if cmd.belt_hold and not self._belt_held:
+            self.kpi.belt_holds += 1
+        self._belt_held = cmd.belt_hold
+        self._update_belt(0.0 if cmd.belt_hold else settings.belt_speed)
+        speed = np.ones(6) if cmd.brake else settings.speed
+        if cmd.velocity_mode:
+            self.interp.plan_velocity(cmd.qd_target, speed)
+        else:
+            self.interp.plan(cmd.q_target, cmd.qd_target, speed, cmd.min_duration)
+        self.interp.sample(self._times, self._sp_pos, self._sp_vel, self._sp_acc)
+        self._grip_force = settings.grip_force
+        m.actuator_forcerange[self._jaw_act] = (-settings.grip_force, settings.grip_force)
+        # Servo input: position, velocity feed-forward and inverse-dynamics
+        # acceleration feed-forward (M q_dd / kp), with M of the arm at this tick.
+        ctrl_all = self._ctrl_all
+        ctrl_all[:, :6] = self._sp_pos + self._kv_kp * self._sp_vel + (self._sp_acc @ self._arm_inertia().T) / self._kp
+        jaw = self._jaw_sp
+        if cmd.jaw_target > jaw and jaw < jaw_opening:
+            jaw = jaw_opening  # opening starts from where the jaws are, not from the squeeze set point
+        # The jaw set point ramps at the jaw speed towards its target within the tick.
+        ramp = jaw + np.sign(cmd.jaw_target - jaw) * cmd.jaw_rate * self._times
+        ctrl_all[:, 6] = np.minimum(ramp, cmd.jaw_target) if cmd.jaw_target > jaw else np.maximum(ramp, cmd.jaw_target)
+        belt_q, belt_v, v = self._belt_q, self._belt_v, self.belt_speed
+        rec, qpos, qvel, ctrl, sensordata = self._rec, self._qpos, self._qvel, self._ctrl, self._sensordata
+        mj_step = mujoco.mj_step
+        for k in range(self.n_sub):
+            ctrl[:7] = ctrl_all[k]
+            qpos[belt_q] = 0.0  # the belt surface stays put; its velocity carries the parts
+            qvel[belt_v] = v
+            mj_step(m, d)
+            rec[k] = sensordata
+        self._jaw_sp = float(ctrl_all[-1, 6])
+        self.interp.advance(cfg.ctrl_dt, self._sp_pos[-1], self._sp_vel[-1], self._sp_acc[-1])
+        self.belt_travel += v * cfg.ctrl_dt
+        self.time += cfg.ctrl_dt
+        self.steps += 1
+        self._last_cmd = cmd
+        self._account(ev)
+        self._update_parts(ev)
+        self.kpi.t = self.time
+        scores = self.kpi.scores(cfg.scales)
+        reward = scores - self._prev_scores
+        self._prev_scores = scores
+        terminated = self.kpi.resolved >= specs.N_OBJECTS
+        truncated = (not terminated) and self.steps >= cfg.max_steps
+        return TickResult(reward, scores, terminated, truncated)
+
+    def _arm_inertia(self) -> Vec:
+        """The 6 x 6 joint-space inertia of the arm (incl. armature) at the current state."""
+        m, d = self.model, self.data
+        out = np.zeros((6, 6))
+        e = np.zeros(m.nv)
+        res = np.zeros(m.nv)
+        for j, dof in enumerate(self._arm_vadr):
+            e[:] = 0.0
+            e[dof] = 1.0
+            mujoco.mj_mulM(m, d, res, e)
+            out[:, j] = res[self._arm_vadr]
+        return out
+
+    def _update_person(self) -> None:
+        pos = self.person.position(self.time)
+        d = self.data
+        if pos is None:
+            d.mocap_pos[self._person_mocap] = (*person_mod.Person.PARKED, 0.0)
+        else:
+            d.mocap_pos[self._person_mocap] = (pos[0], pos[1], 0.0)
+
+    def _update_belt(self, set_point: float) -> None:
+        cfg = self.cfg
+        dt = cfg.ctrl_dt
+        step = cfg.belt_accel * dt
+        self.belt_set += float(np.clip(set_point - self.belt_set, -step, step))
+        # Ornstein-Uhlenbeck speed disturbance, clipped to +-belt_variation.
+        theta, sigma = 0.5, 0.5 * cfg.belt_variation
+        self.belt_disturbance += -theta * self.belt_disturbance * dt + sigma * math.sqrt(dt) * float(
+            self._rng_belt.normal()
+        )
+        self.belt_disturbance = float(np.clip(self.belt_disturbance, -cfg.belt_variation, cfg.belt_variation))
+        self.belt_speed = max(0.0, self.belt_set * (1.0 + self.belt_disturbance))
+
+    def _sense(self) -> None:
+        for p in self.parts:
+            if p.state != "belt":
+                continue
+            pos, yaw, _ = self.part_pose(p.index)
+            if not (specs.BELT_Y_START <= pos[1] <= specs.BELT_Y_END):
+                continue
+            x, y, yw, dims = self.camera.measure(pos, yaw, p.spec.dims)
+            self.tracks.setdefault(p.index, Track()).update(x, y, yw, dims, self.belt_travel)
+
+    # --- accounting --------------------------------------------------------------
+    def _account(self, ev: Any) -> None:
+        cfg, k, rec, d = self.cfg, self.kpi, self._rec, self.data
+        dt = cfg.sim_dt
+        tau = rec[:, self._s_tau]
+        qd = rec[:, self._s_qd]
+        power = tau * qd
+        k.energy_arm_mech += float(np.maximum(power, 0.0).sum()) * dt
+        k.energy_arm_copper += float((COPPER_LOSS * tau * tau).sum()) * dt
+        f = rec[:, self._s_fj]
+        k.energy_gripper += float((f * f).sum()) * dt * GRIPPER_PEAK_POWER / specs.GRIP_FORCE_RANGE[1] ** 2
+        k.energy_belt += BELT_DRAG * self.belt_speed * cfg.ctrl_dt
+        buf = self._acc_buf
+        buf[0] = self._last_acc
+        buf[1:] = self._sp_acc
+        jerk = np.diff(buf, axis=0) / dt
+        self._last_acc = self._sp_acc[-1].copy()
+        k.accel_integral += float(((self._sp_acc / ACCEL_LIMIT) ** 2).sum()) * dt
+        k.jerk_integral += float(((jerk / JERK_LIMIT) ** 2).sum()) * dt
+        k.torque_integral += float(((tau / TORQUE_LIMIT) ** 2).sum()) * dt
+        # Collisions: count rising edges of each monitor within the tick.
+        col = rec[:, self._s_col] > 0
+        hit = col.any(axis=0)
+        for j in np.flatnonzero(hit) if hit.any() or self._col_active.any() else ():
+            prev = self._col_active[j]
+            rises = int(np.sum(col[1:, j] & ~col[:-1, j])) + int(col[0, j] and not prev)
+            if rises:
+                k.collisions += rises
+                name = self._col_names[j]
+                k.collision_kinds[name] = k.collision_kinds.get(name, 0) + rises
+        self._col_active = col[-1].copy()
+        self._check_hard_contacts()
+        # Safety: speed and separation monitoring against the person.
+        vel = np.zeros(6)
+        mujoco.mj_objectVelocity(self.model, d, mujoco.mjtObj.mjOBJ_SITE, self._tcp, vel, 0)
+        self.tcp_speed = float(np.linalg.norm(vel[3:]))
+        ppos = self.person.position(self.time)
+        if ppos is None:
+            self.person_radius = self.person_separation = 3.0
+        else:
+            self.person_radius = math.hypot(*ppos)
+            sep = 3.0
+            if self.person_radius < 2.0:
+                for g in self._sep_geoms:
+                    sep = min(
+                        sep,
+                        mujoco.mj_geomDistance(self.model, d, g, self._person_geom, 3.0, self._dist_fromto),
+                    )
+            self.person_separation = max(0.0, float(sep))
+            k.min_separation = min(k.min_separation, self.person_separation)
+            if self.person_radius < specs.COLLABORATIVE_RADIUS:
+                allowed = 0.0 if self.person_radius < specs.RESTRICTED_RADIUS else specs.REDUCED_TCP_SPEED
+                excess = max(0.0, self.tcp_speed - allowed) / specs.REDUCED_TCP_SPEED
+                k.speed_penalty += excess * cfg.ctrl_dt
+            if self.person_separation < specs.MIN_SEPARATION:
+                gap = (specs.MIN_SEPARATION - self.person_separation) / 0.02
+                k.separation_penalty += (math.exp(gap) - 1.0) * cfg.ctrl_dt
+        if ev.cycle_time is not None:
+            k.cycles.append(ev.cycle_time)
+        if ev.classified is not None:
+            part, pred = ev.classified
+            k.classified += 1
+            k.classified_ok += int(pred == self.parts[part].type_index)
+        if ev.grasp_failed is not None:
+            k.grasp_failures += 1
+
+    def _check_hard_contacts(self) -> None:
+        """A part pressed against the environment with more than 50 N is a collision."""
+        d = self.data
+        if d.ncon == 0:
+            return
+        geom = d.contact.geom
+        g1, g2 = geom[:, 0], geom[:, 1]
+        pair = (self._is_obj_geom[g1] & self._is_env_geom[g2]) | (self._is_obj_geom[g2] & self._is_env_geom[g1])
+        if not pair.any():
+            return
+        # The first constraint row of a contact is its normal force.
+        normal = d.efc_force[d.contact.efc_address[pair]]
+        if float(normal.max(initial=0.0)) > specs.CONTACT_FORCE_LIMIT:
+            self.kpi.collisions += 1
+            self.kpi.collision_kinds["part_force"] = self.kpi.collision_kinds.get("part_force", 0) + 1
+
+    def _update_parts(self, ev: Any) -> None:
+        """Ground-truth outcome of each part: held, placed, misrouted, dropped or missed."""
+        tcp = self.data.site_xpos[self._tcp] - np.array([0.0, 0.0, self._base_z])
+        k = self.kpi
+        if ev.released is not None:
+            part, station, slot = ev.released
+            p = self.parts[part]
+            if p.state == "held":
+                p.state = "free"
+                p.free_since = self.time
+                p.target = (station, slot)
+        for p in self.parts:
+            if p.state in ("queued", "placed", "misrouted", "dropped", "missed"):
+                continue
+            pos, yaw, _ = self.part_pose(p.index)
+            h = p.spec.dims[2] / 2
+            if p.state == "belt":
+                if pos[1] > specs.BELT_Y_END + 0.03 or pos[2] < -0.05:
+                    p.state = "missed"
+                    k.missed += 1
+                    self._park_part(p.index)
+                elif np.linalg.norm(pos - tcp) < 0.04 and pos[2] > h + 0.008:
+                    p.state = "held"
+            elif p.state == "held":
+                if np.linalg.norm(pos - tcp) > 0.05:
+                    p.state = "free"
+                    p.free_since = self.time
+                    p.target = None
+            elif p.state == "free":
+                v = self.data.qvel[self._obj_vadr[p.index] : self._obj_vadr[p.index] + 3]
+                settled = float(np.linalg.norm(v)) < 0.005 and self.time - p.free_since > 0.2
+                if not (settled or self.time - p.free_since > 1.5):
+                    continue
+                self._resolve(p, pos, yaw, h)
+
+    def _resolve(self, p: Part, pos: Vec, yaw: float, h: float) -> None:
+        k = self.kpi
+        on = None
+        for st, (cx, cy) in specs.STATION_XY.items():
+            if abs(pos[0] - cx) <= specs.TABLE_HALF and abs(pos[1] - cy) <= specs.TABLE_HALF and abs(pos[2] - h) < 0.01:
+                on = st
+        on_belt = abs(pos[0] - specs.BELT_X) <= specs.BELT_HALF_WIDTH and abs(pos[2] - h) < 0.01
+        if on is None or p.target is None:
+            if on_belt and p.target is None and specs.BELT_Y_START < pos[1] < specs.BELT_Y_END:
+                p.state = "belt"  # fell back onto the belt: it can be picked again
+                return
+            p.state = "dropped"
+            k.dropped += 1
+            return
+        if on != p.spec.station:
+            p.state = "misrouted"
+            k.misrouted += 1
+            return
+        p.state = "placed"
+        k.placed_ok += 1
+        sx, sy = specs.station_slot(*p.target)
+        err_mm = 1000.0 * math.hypot(pos[0] - sx, pos[1] - sy)
+        period = p.spec.symmetry
+        dyaw = (yaw - specs.PLACE_YAW + period / 2) % period - period / 2
+        yaw_deg = abs(math.degrees(dyaw))
+        k.pos_errors_mm.append(err_mm)
+        k.yaw_errors_deg.append(yaw_deg)
+        # Pose error: position plus the arc the yaw error moves the part's end through.
+        k.pose_errors_mm.append(err_mm + 1000.0 * p.spec.dims[0] / 2 * abs(dyaw))
+
+    # --- observation -------------------------------------------------------------
+    def observation(self) -> NDArray[np.float32]:
+        """The flat observation in layout.OBSERVATION order (SI units)."""
+        d = self.data
+        ob = np.zeros(layout.OBSERVATION.size, dtype=np.float32)
+        sl = self._obs_slices.__getitem__
+        ob[sl("joint_pos")] = d.qpos[self._arm_qadr]
+        ob[sl("joint_vel")] = d.qvel[self._arm_vadr]
+        fq = d.qpos[self._finger_q]
+        ob[sl("gripper_opening")] = fq[0] + fq[1]
+        ob[sl("gripper_force")] = float(np.mean(np.abs(self._rec[-1, self._s_fj]))) if self.steps else 0.0
+        ob[sl("tcp_speed")] = self.tcp_speed
+        job = self.controller.job
+        tr = self.tracks.get(job.part) if job is not None else None
+        if job is not None and tr is not None:
+            x, y = tr.position(self.belt_travel)
+            ob[sl("target_pos")] = (x, y, tr.dims[2] / 2)
+            ob[sl("target_yaw")] = (math.sin(2 * tr.yaw), math.cos(2 * tr.yaw))
+            ob[sl("target_dims")] = tr.dims
+            ob[sl("target_valid")] = 1.0
+        ob[sl("belt_speed")] = self.belt_speed
+        occ = self.controller.occupancy
+        ob[sl("station_occupancy")] = [occ[s] / specs.STATION_CAPACITY for s in specs.STATIONS]
+        ob[sl("person_separation")] = self.person_separation
+        ob[sl("person_radius")] = self.person_radius
+        phase = np.zeros(len(layout.PHASES), dtype=np.float32)
+        phase[layout.PHASES.index(self.controller.phase)] = 1.0
+        ob[sl("phase")] = phase
+        ob[sl("progress")] = self.kpi.resolved / specs.N_OBJECTS
+        ob[sl("elapsed")] = min(1.0, self.time / self.cfg.time_cap)
+        ob[sl("weights")] = self.weights
+        return ob
+
+    def info(self) -> dict[str, Any]:
+        """Raw physical KPIs and the current scores."""
+        return {
+            "kpis": self.kpi.summary(),
+            "scores": self._prev_scores.copy(),
+            "phase": self.controller.phase,
+            "time": self.time,
+        }

@@ -1,0 +1,91 @@
+"""One config object for the cell: timing, disturbances, sensing and episodes."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+ASSETS = Path(__file__).parent / "assets"
+SCENE_XML = ASSETS / "cell.xml"
+
+
+@dataclass(frozen=True)
+class ObjectiveScales:
+    """Constants that map raw episode KPIs to the [0, 1] objective scores.
+
+    Each score is linear between a floor (score 0) and a ceiling (score 1) and
+    clipped, except safety, which decays exponentially with the accumulated
+    penalty. docs/objectives.md gives the measurements behind the constants.
+    """
+
+    throughput_max: float = 12.0
+    """placements/min scoring 1: the mean arrival rate (0.2 parts/s)."""
+    cycle_best: float = 2.0
+    """s per cycle scoring 1 (about the arm's limit)."""
+    cycle_worst: float = 10.0
+    """s per cycle scoring 0."""
+    energy_best: float = 100.0
+    """J per placement scoring 1."""
+    energy_worst: float = 700.0
+    """J per placement scoring 0."""
+    precision_worst: float = 12.0
+    """mean pose error in mm scoring 0 (0 mm scores 1)."""
+    wear_worst: float = 6.0
+    """wear index per placement scoring 0 (0 scores 1)."""
+    safety_scale: float = 2.0
+    """penalty-seconds that reduce the safety score to 1/e."""
+    collision_penalty: float = 5.0
+    """penalty-seconds added per collision event."""
+
+
+@dataclass(frozen=True)
+class CellConfig:
+    """Everything that defines one cell configuration. Hashed into archives."""
+
+    ctrl_dt: float = 0.05
+    """control period, s (20 Hz)."""
+    sim_dt: float = 0.002
+    """physics step, s; must divide ctrl_dt."""
+    time_cap: float = 180.0
+    """episode time cap, s."""
+    arrival_rate: float = 0.2
+    """Poisson arrival rate of parts on the belt, 1/s."""
+    min_spacing: float = 0.2
+    """minimum distance between consecutive parts on the belt, m."""
+    belt_variation: float = 0.10
+    """relative amplitude of the belt speed disturbance."""
+    belt_accel: float = 0.5
+    """belt acceleration limit, m/s^2."""
+    sensor_noise: float = 0.002
+    """std of measured part position and dimensions, m."""
+    yaw_noise_deg: float = 2.0
+    """std of measured part yaw, degrees."""
+    person_enabled: bool = True
+    """whether a person walks into the cell."""
+    person_mean_interval: float = 25.0
+    """mean time between the person's visits, s."""
+    sleep: bool = True
+    """let MuJoCo put resting parts to sleep (a pure speed-up)."""
+    scales: ObjectiveScales = field(default_factory=ObjectiveScales)
+
+    @property
+    def n_substeps(self) -> int:
+        """Physics steps per control step, derived from the two periods."""
+        n = round(self.ctrl_dt / self.sim_dt)
+        if abs(n * self.sim_dt - self.ctrl_dt) > 1e-9:
+            raise ValueError(f"sim_dt {self.sim_dt} does not divide ctrl_dt {self.ctrl_dt}")
+        return n
+
+    @property
+    def max_steps(self) -> int:
+        return int(round(self.time_cap / self.ctrl_dt))
+
+    def config_hash(self) -> str:
+        """sha256 over this config and the MJCF assets: the archive's cell identity."""
+        h = hashlib.sha256(json.dumps(asdict(self), sort_keys=True).encode())
+        for path in sorted(ASSETS.glob("*.xml")):
+            h.update(path.name.encode())
+            h.update(path.read_bytes())
+        return h.hexdigest()

@@ -1,0 +1,460 @@
+"""The pick-and-place controller that runs under every policy.
+
+Each 20 Hz tick it turns the tracked parts and the policy's set points
+(joint speed limits, grip force, belt speed, clearance, release dwell) into a
+joint target for the interpolator and a jaw command. Moving parts are picked
+in conveyor-tracking fashion: the target pose moves with the belt and the
+joint target carries the matching joint velocity. The controller only sees
+what a real one would: joint states, jaw width and force, and the camera's
+tracks; the cell keeps the ground truth for the KPIs.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Final
+
+import numpy as np
+from numpy.typing import NDArray
+
+from sim_client import kinematics as kin
+from sim_client import specs
+from sim_client.motion import ACCEL_LIMIT, JointInterpolator
+from sim_client.perception import Track, classify, station_of
+
+Vec = NDArray[np.float64]
+
+#: Pick window along the belt (base frame y, m): parts are tracked from the belt
+#: start; a grasp must complete before Y_PICK_MAX.
+Y_TRACK_MIN: Final = specs.BELT_Y_START
+Y_PICK_MIN: Final = -0.50
+Y_PICK_MAX: Final = 0.48
+READY_XY: Final = (specs.BELT_X, -0.30)
+READY_Z: Final = 0.16
+#: TCP height above the part's supporting surface when gripping: the pad centre
+#: row at half the part height, but never so low that the finger tips (15 mm
+#: below the TCP) come within 4 mm of the surface.
+MIN_GRASP_Z: Final = 0.019
+PLACE_GAP: Final = 0.002
+FINGER_TIP: Final = 0.015  # finger tips below the TCP, m
+JAW_MARGIN: Final = 0.015
+CLOSE_SPEED: Final = 0.15  # m/s of jaw opening (RG2: 20-150 mm/s)
+OPEN_SPEED: Final = 0.15
+OPEN_WIDTH: Final = 0.09
+#: Reference joint configuration (elbow up, tool down) that fixes the IK branch.
+Q_REFERENCE: Final = np.array([2.5, -1.4, 1.7, -1.8, -1.5708, 0.0])
+MIN_TRACK_SAMPLES: Final = 3
+BELT_DECEL: Final = 0.5  # m/s^2, the belt's ramp
+HOLD_MARGIN: Final = 0.03  # m
+#: Extra time the approach point is placed downstream of the predicted meeting point, s.
+APPROACH_MARGIN: Final = 0.15
+#: Vertical acceleration of the descent onto a part at full speed, m/s^2.
+DESCEND_ACCEL: Final = 3.0
+#: Proportional gain of the conveyor-tracking servo, 1/s.
+TRACK_GAIN: Final = 6.0
+
+
+@dataclass
+class Settings:
+    """The policy's set points for this tick, in physical units."""
+
+    speed: Vec
+    grip_force: float
+    belt_speed: float
+    clearance: float
+    dwell: float
+
+    @classmethod
+    def from_physical(cls, phys: Vec) -> Settings:
+        return cls(phys[:6].copy(), float(phys[6]), float(phys[7]), float(phys[8]), float(phys[9]))
+
+
+@dataclass
+class Sensed:
+    """What the controller reads each tick."""
+
+    t: float
+    q_setpoint: Vec
+    qd_setpoint: Vec
+    tcp_pos: Vec
+    jaw_opening: float
+    jaw_force: float
+    jaw_speed: float
+    belt_speed: float
+    belt_travel: float
+    tracks: dict[int, Track]
+
+
+@dataclass
+class Command:
+    """Joint target and jaw command for the interpolator and the jaw servo."""
+
+    q_target: Vec
+    qd_target: Vec
+    jaw_target: float  # jaw opening set point the jaw ramps towards, m
+    jaw_rate: float  # m/s
+    phase: str
+    brake: bool = False
+    belt_hold: bool = False  # stop the belt: a part would leave the pick window untaken
+    velocity_mode: bool = False  # track qd_target with a velocity-interface trajectory
+    min_duration: float = 0.0  # arrive no earlier than this (meeting a moving part)
+
+
+@dataclass
+class Events:
+    """Things that happened this tick that the cell turns into KPIs."""
+
+    cycle_started: bool = False
+    cycle_time: float | None = None
+    classified: tuple[int, int] | None = None  # (part, predicted type)
+    released: tuple[int, str, int] | None = None  # (part, station, slot)
+    grasp_failed: int | None = None
+
+
+@dataclass
+class _Job:
+    part: int
+    yaw: float
+    dims: Vec
+    started: float
+    station: str = ""
+    slot: int = 0
+    q_pick: Vec = field(default_factory=lambda: np.zeros(6))
+    stable_ticks: int = 0
+    dwell_left: float = 0.0
+    lift_target: Vec = field(default_factory=lambda: np.zeros(3))
+    lead: float = 0.0  # time until the approach meets the part
+    aligned: bool = False
+    z_t0: float | None = None
+    z_from: float = 0.0
+    z_dur: float = 0.3
+
+
+def _min_jerk(z0: float, z1: float, tau: float, duration: float) -> tuple[float, float]:
+    """Position and velocity of a minimum-jerk move from z0 to z1 at phase tau in [0, 1]."""
+    t = min(max(tau, 0.0), 1.0)
+    shape = t * t * t * (10.0 - 15.0 * t + 6.0 * t * t)
+    rate = 30.0 * t * t * (1.0 - t) * (1.0 - t) / duration
+    return z0 + (z1 - z0) * shape, (z1 - z0) * rate
+
+
+class PickPlaceController:
+    """State machine: idle, approach, descend, grasp, lift, transport, lower, release, retreat."""
+
+    def __init__(self, ctrl_dt: float) -> None:
+        self.ctrl_dt = ctrl_dt
+        # Stay on one IK branch (shoulder, elbow up, wrist): a branch switch is a
+        # large reconfiguration through the workspace.
+        self.branch = kin.branch_of(Q_REFERENCE)
+        self.q_ready = self._ik(np.array([*READY_XY, READY_Z]), math.pi / 2, Q_REFERENCE)
+        self.reset()
+
+    def reset(self) -> None:
+        self.phase = "idle"
+        self.job: _Job | None = None
+        self.occupancy = dict.fromkeys(specs.STATIONS, 0)
+        self.station_height = dict.fromkeys(specs.STATIONS, 0.0)
+        self.jaw_target = OPEN_WIDTH
+        self.stopped_from: str | None = None
+        self.ticks_in_phase = 0
+        self._q_last = self.q_ready.copy()
+
+    # --- kinematic helpers -------------------------------------------------------
+    def _ik(self, pos: Vec, yaw: float, q_ref: Vec) -> Vec:
+        q = kin.inverse(kin.tool_down_pose(pos, yaw), q_ref, branch=self.branch)
+        if q is None:
+            raise ValueError(f"pose out of reach: {pos}")
+        return q
+
+    def _tool_yaw(self, part_yaw: float, period: float, q_ref: Vec, pos: Vec) -> float:
+        """Jaw axis across the part's width, choosing the symmetric twin that turns the wrist least."""
+        base = part_yaw + math.pi / 2
+        best, best_cost = base, math.inf
+        for k in range(int(round(2 * math.pi / period))):
+            yaw = base + k * period
+            q = kin.inverse(kin.tool_down_pose(pos, yaw), q_ref, branch=self.branch)
+            if q is None:
+                continue
+            cost = abs(q[5] - q_ref[5]) + 0.1 * float(np.sum(np.abs(q[:5] - q_ref[:5])))
+            if cost < best_cost:
+                best, best_cost = yaw, cost
+        return best
+
+    def _track_target(self, pos: Vec, yaw: float, vy: float, q_ref: Vec, vz: float = 0.0) -> tuple[Vec, Vec]:
+        """Joint target for a pose moving at (0, vy, vz), and its joint velocity."""
+        q = self._ik(pos, yaw, q_ref)
+        if vy == 0.0 and vz == 0.0:
+            return q, np.zeros(6)
+        h = 0.02
+        q2 = kin.inverse(kin.tool_down_pose(pos + np.array([0.0, vy * h, vz * h]), yaw), q, branch=self.branch)
+        return q, (np.zeros(6) if q2 is None else (q2 - q) / h)
+
+    @staticmethod
+    def grasp_z(height: float) -> float:
+        """TCP height above the supporting surface when gripping a part of this height."""
+        return max(0.5 * height, MIN_GRASP_Z)
+
+    @staticmethod
+    def hover_z(height: float, clearance: float) -> float:
+        """TCP height with the finger tips `clearance` above the top of a part."""
+        return height + FINGER_TIP + clearance
+
+    # --- target selection --------------------------------------------------------
+    def _choose(self, s: Sensed) -> int | None:
+        """The most downstream tracked part that can still be picked in time."""
+        best: int | None = None
+        best_y = -math.inf
+        for i, tr in s.tracks.items():
+            if tr.n < MIN_TRACK_SAMPLES:
+                continue
+            _, y = tr.position(s.belt_travel)
+            # Rough time to reach it and grip it: the move plus descent and closing.
+            y_at_grasp = y + s.belt_speed * 1.2
+            if y_at_grasp > Y_PICK_MAX or y < Y_TRACK_MIN:
+                continue
+            if y > best_y:
+                best, best_y = i, y
+        return best
+
+    # --- the tick ----------------------------------------------------------------
+    def tick(self, s: Sensed, cfg: Settings, interp: JointInterpolator, stop: bool) -> tuple[Command, Events]:
+        ev = Events()
+        if stop:
+            if self.phase != "stopped":
+                self.stopped_from = self.phase
+                self.phase = "stopped"
+            return self._hold(s, brake=True), ev
+        if self.phase == "stopped":
+            self.phase = self.stopped_from or "idle"
+            self.stopped_from = None
+        before = self.phase
+        try:
+            cmd = self._step(s, cfg, interp, ev)
+        except ValueError:
+            # A target out of reach: drop this attempt and go back to the ready pose;
+            # the part stays eligible while it is inside the pick window.
+            self.job = None
+            self.phase = "idle"
+            cmd = self._goto(self.q_ready, s)
+        self._q_last = cmd.q_target
+        self.ticks_in_phase = 0 if self.phase != before else self.ticks_in_phase + 1
+        cmd.belt_hold = self._belt_hold(s)
+        return cmd, ev
+
+    def _belt_hold(self, s: Sensed) -> bool:
+        """Line-stop logic: hold the belt while an untaken part would run out of the window.
+
+        The belt stops within v^2 / (2 a) at its 0.5 m/s^2 ramp; a part the arm is
+        already gripping or lifting does not count.
+        """
+        stop_dist = s.belt_speed * s.belt_speed / (2 * BELT_DECEL) + HOLD_MARGIN
+        taking = self.job.part if self.job is not None and self.phase in ("grasp", "lift") else None
+        for i, tr in s.tracks.items():
+            if i == taking or tr.n < MIN_TRACK_SAMPLES:
+                continue
+            y = tr.position(s.belt_travel)[1]
+            if y <= Y_PICK_MAX and y + stop_dist > Y_PICK_MAX:
+                return True
+        return False
+
+    def _hold(self, s: Sensed, brake: bool = False) -> Command:
+        return Command(s.q_setpoint.copy(), np.zeros(6), self.jaw_target, CLOSE_SPEED, self.phase, brake)
+
+    def _goto(self, q: Vec, s: Sensed) -> Command:
+        return Command(q, np.zeros(6), self.jaw_target, OPEN_SPEED, self.phase)
+
+    def _meeting_time(
+        self, pos: Vec, yaw: float, vy: float, speed: Vec, interp: JointInterpolator, q_ref: Vec
+    ) -> float:
+        """Time for the arm to reach a part riding the belt at vy (two fixed-point passes).
+
+        The meeting point is never upstream of the pick window: the arm waits there.
+        """
+        t = 0.0
+        for _ in range(2):
+            meet = pos + np.array([0.0, vy * t, 0.0])
+            meet[1] = max(meet[1], Y_PICK_MIN)
+            q = self._ik(meet, yaw, q_ref)
+            t = min(interp.duration(q, np.zeros(6), speed), 2.5)
+        return t
+
+    def _servo(self, pos: Vec, yaw: float, vy: float, speed: Vec, sensed: Sensed, vz: float = 0.0) -> tuple[Vec, Vec]:
+        """Conveyor tracking: velocity feed-forward plus a proportional pull onto the target."""
+        q, qd_belt = self._track_target(pos, yaw, vy, sensed.q_setpoint, vz)
+        s = np.clip(speed, 0.05, 1.0)
+        vmax = s * specs.JOINT_SPEED_LIMIT
+        err = q - (sensed.q_setpoint + sensed.qd_setpoint * self.ctrl_dt)
+        # Proportional far from the target, square-root braking curve near it, so the
+        # commanded speed can always be shed within half the acceleration limit.
+        brake = np.sqrt(0.5 * ACCEL_LIMIT * s * s * np.abs(err))
+        pull = np.sign(err) * np.minimum(TRACK_GAIN * np.abs(err), brake)
+        qd = qd_belt + np.clip(pull, -0.8 * vmax, 0.8 * vmax)
+        return q, qd
+
+    def _step(self, s: Sensed, cfg: Settings, interp: JointInterpolator, ev: Events) -> Command:
+        # `remaining` belongs to the target planned last tick: only trust it once the
+        # current phase has planned its own target.
+        remaining = interp.remaining if self.ticks_in_phase > 0 else math.inf
+        job = self.job
+        if self.phase == "idle":
+            part = self._choose(s)
+            if part is None:
+                return self._goto(self.q_ready, s)
+            tr = s.tracks[part]
+            dims = tr.dims
+            period = specs.OBJECT_TYPES[classify(dims)].symmetry
+            x, y = tr.position(s.belt_travel)
+            hover = np.array([x, max(y, Y_PICK_MIN), self.hover_z(dims[2], cfg.clearance)])
+            yaw = self._tool_yaw(tr.yaw, period, s.q_setpoint, hover)
+            self.job = job = _Job(part, yaw, dims.copy(), s.t)
+            self.jaw_target = min(specs.JAW_STROKE, min(dims[0], dims[1]) + JAW_MARGIN)
+            self.phase = "approach"
+            ev.cycle_started = True
+        assert job is not None
+
+        if self.phase in ("approach", "descend", "grasp"):
+            tr = s.tracks.get(job.part)
+            if tr is None:
+                # The part left the belt (picked up by accident, knocked off): give up.
+                self.job = None
+                self.phase = "idle"
+                return self._goto(self.q_ready, s)
+            job.dims = tr.dims.copy()
+            x, y = tr.position(s.belt_travel)
+            gz = self.grasp_z(job.dims[2])
+            z = self.hover_z(job.dims[2], cfg.clearance) if self.phase == "approach" else gz
+            here = np.array([x, y, z])
+            velocity_mode = self.phase != "approach"
+            min_duration = 0.0
+            if self.phase == "approach":
+                if job.lead <= 0.0 and s.t - job.started < self.ctrl_dt:
+                    job.lead = self._meeting_time(here, job.yaw, s.belt_speed, cfg.speed, interp, s.q_setpoint)
+                # Hover still just downstream of where the part will be when the arm
+                # arrives; the point stays put as the part rides towards it. The offset
+                # v / K is where the tracking servo starts from rest without lagging.
+                job.lead = max(0.0, job.lead - self.ctrl_dt)
+                lead_in = s.belt_speed / TRACK_GAIN
+                meet = here + np.array([0.0, s.belt_speed * job.lead + lead_in, 0.0])
+                meet[1] = max(meet[1], Y_PICK_MIN)
+                q = self._ik(meet, job.yaw, s.q_setpoint)
+                qd = np.zeros(6)
+            else:
+                # Line up over the part at hover height first (with hysteresis, so a
+                # wobble of the estimate does not bounce the jaws), then go down along
+                # a minimum-jerk height profile that ends at rest on the grasp height.
+                off = float(np.hypot(s.tcp_pos[0] - x, s.tcp_pos[1] - y))
+                job.aligned = (job.aligned and off < 0.02) or off < 0.012
+                if job.aligned and job.z_t0 is None:
+                    job.z_t0, job.z_from = s.t, float(s.tcp_pos[2])
+                    # Peak acceleration of the profile, 5.77 dz / T^2, kept to DESCEND_ACCEL s^2.
+                    sc = float(np.clip(np.mean(cfg.speed[:3]), 0.1, 1.0))
+                    job.z_dur = max(0.15, math.sqrt(5.77 * abs(job.z_from - gz) / (DESCEND_ACCEL * sc * sc)))
+                if job.z_t0 is None:
+                    zt, vz = self.hover_z(job.dims[2], cfg.clearance), 0.0
+                else:
+                    zt, vz = _min_jerk(job.z_from, gz, (s.t + self.ctrl_dt - job.z_t0) / job.z_dur, job.z_dur)
+                # Feed-forward of the target's own velocity, plus a pull on the error
+                # between where the target and the set point will be at the tick's end.
+                ahead = np.array([x, y + s.belt_speed * self.ctrl_dt, zt])
+                q, qd = self._servo(ahead, job.yaw, s.belt_speed, cfg.speed, s, vz)
+            if y > Y_PICK_MAX + 0.02:
+                # It ran out of the pick window: let it go.
+                self.job = None
+                self.phase = "idle"
+                self.jaw_target = OPEN_WIDTH
+                return self._goto(self.q_ready, s)
+            err_xy = float(np.hypot(s.tcp_pos[0] - x, s.tcp_pos[1] - y))
+            err_z = abs(float(s.tcp_pos[2]) - z)
+            if self.phase == "approach":
+                upstream = float(s.tcp_pos[1]) - y
+                settled = remaining < 2 * self.ctrl_dt  # the wrist has turned to the part's yaw too
+                if settled and upstream < s.belt_speed / TRACK_GAIN + 0.005 and abs(float(s.tcp_pos[0]) - x) < 0.015:
+                    self.phase = "descend"
+            elif (
+                self.phase == "descend"
+                and job.z_t0 is not None
+                and s.t - job.z_t0 >= job.z_dur
+                and err_xy < 0.004
+                and err_z < 0.002
+            ):
+                self.phase = "grasp"
+                self.jaw_target = -0.06  # squeeze: the servo saturates at the grip force
+            elif self.phase == "grasp":
+                width = min(job.dims[0], job.dims[1])
+                closed_on_part = s.jaw_opening < width + 0.004
+                if s.jaw_opening < max(width - 0.008, 0.004):
+                    ev.grasp_failed = job.part
+                    self.jaw_target = min(specs.JAW_STROKE, width + JAW_MARGIN)
+                    self.phase = "descend"
+                    job.z_t0, job.aligned, job.stable_ticks = None, False, 0
+                elif closed_on_part and abs(s.jaw_speed) < 0.002 and s.jaw_force > 0.7 * cfg.grip_force:
+                    job.stable_ticks += 1
+                    if job.stable_ticks >= 2:
+                        self.phase = "lift"
+                        # Lift until the part's bottom clears the belt by the clearance.
+                        job.lift_target = s.tcp_pos + np.array([0.0, 0.5 * s.belt_speed * 0.4, 0.0])
+                        job.lift_target[2] = gz + cfg.clearance
+                        pred = classify(job.dims)
+                        job.station = station_of(pred)
+                        job.slot = self.occupancy[job.station]
+                        ev.classified = (job.part, pred)
+            rate = CLOSE_SPEED if self.phase == "grasp" else OPEN_SPEED
+            return Command(
+                q, qd, self.jaw_target, rate, self.phase, velocity_mode=velocity_mode, min_duration=min_duration
+            )
+
+        width = min(job.dims[0], job.dims[1])
+        if self.phase in ("lift", "transport", "lower") and s.jaw_opening < max(width - 0.008, 0.004):
+            # The part slipped out of the jaws: open, go home, leave it to the KPIs.
+            self.job = None
+            self.phase = "idle"
+            self.jaw_target = OPEN_WIDTH
+            return self._goto(self.q_ready, s)
+
+        gz = self.grasp_z(job.dims[2])
+        sx, sy = specs.station_slot(job.station, job.slot) if job.station else (0.0, 0.0)
+        place = np.array([sx, sy, gz + PLACE_GAP])
+        # Over a station the carried part's bottom clears the tallest part already there.
+        above = place + np.array([0.0, 0.0, self.station_height[job.station or "high"] + cfg.clearance])
+        clear = np.array([sx, sy, self.hover_z(job.dims[2], cfg.clearance) + PLACE_GAP])
+        period = specs.OBJECT_TYPES[classify(job.dims)].symmetry
+
+        if self.phase == "lift":
+            q = self._ik(job.lift_target, job.yaw, s.q_setpoint)
+            if remaining < 1.5 * self.ctrl_dt:
+                self.phase = "transport"
+                job.yaw = self._tool_yaw(specs.PLACE_YAW, period, s.q_setpoint, above)
+            return Command(q, np.zeros(6), self.jaw_target, CLOSE_SPEED, self.phase)
+        if self.phase == "transport":
+            q = self._ik(above, job.yaw, s.q_setpoint)
+            if remaining < 1.5 * self.ctrl_dt:
+                self.phase = "lower"
+                job.dwell_left = -1.0
+            return Command(q, np.zeros(6), self.jaw_target, CLOSE_SPEED, self.phase)
+        if self.phase == "lower":
+            q = self._ik(place, job.yaw, s.q_setpoint)
+            if remaining < 0.5 * self.ctrl_dt:
+                if job.dwell_left < 0:
+                    job.dwell_left = cfg.dwell
+                job.dwell_left -= self.ctrl_dt
+                if job.dwell_left <= 0:
+                    self.phase = "release"
+                    self.jaw_target = min(specs.JAW_STROKE, width + JAW_MARGIN)
+                    self.occupancy[job.station] += 1
+                    self.station_height[job.station] = max(self.station_height[job.station], float(job.dims[2]))
+            return Command(q, np.zeros(6), self.jaw_target, CLOSE_SPEED, self.phase)
+        if self.phase == "release":
+            q = self._ik(place, job.yaw, s.q_setpoint)
+            if s.jaw_opening >= width + 0.008:
+                self.phase = "retreat"
+                ev.cycle_time = s.t - job.started
+                ev.released = (job.part, job.station, job.slot)
+            return Command(q, np.zeros(6), self.jaw_target, OPEN_SPEED, self.phase)
+        if self.phase == "retreat":
+            q = self._ik(clear, job.yaw, s.q_setpoint)
+            if remaining < 1.5 * self.ctrl_dt:
+                self.job = None
+                self.phase = "idle"
+            return Command(q, np.zeros(6), self.jaw_target, OPEN_SPEED, self.phase)
+        raise AssertionError(f"unknown phase {self.phase}")

@@ -1,0 +1,124 @@
+"""Joint trajectory generation: a jerk-limited online interpolator (Ruckig).
+
+Each control tick the controller hands over a joint target (position and
+velocity) and the limits of that tick. Ruckig plans a time-optimal,
+time-synchronised trajectory from the current set point under those limits,
+and the cell samples it at every physics step, as a robot controller's
+interpolator does between its 20 Hz commands.
+"""
+
+from __future__ import annotations
+
+from typing import Final
+
+import numpy as np
+import ruckig
+from numpy.typing import NDArray
+
+from sim_client import specs
+
+#: Joint acceleration and jerk limits at full speed. Slower speed settings scale
+#: velocity by s, acceleration by s^2 and jerk by s^3, which is a pure time
+#: scaling of the same path (what a UR speed slider does).
+ACCEL_LIMIT: Final = np.array([8.0, 8.0, 8.0, 12.0, 12.0, 12.0])
+JERK_LIMIT: Final = np.array([400.0, 400.0, 400.0, 800.0, 800.0, 800.0])
+
+Vec = NDArray[np.float64]
+
+
+class JointInterpolator:
+    """Online jerk-limited trajectory from the current set point to a moving target."""
+
+    def __init__(self, n_dof: int = 6) -> None:
+        self._otg = ruckig.Ruckig(n_dof)
+        self._inp = ruckig.InputParameter(n_dof)
+        self._traj = ruckig.Trajectory(n_dof)
+        self._probe = ruckig.Trajectory(n_dof)
+        self.n_dof = n_dof
+        self.pos = np.zeros(n_dof)
+        self.vel = np.zeros(n_dof)
+        self.acc = np.zeros(n_dof)
+        self.remaining = 0.0
+        self.fallbacks = 0
+
+    def reset(self, q: Vec) -> None:
+        """Hold still at q."""
+        self.pos = np.array(q, dtype=np.float64)
+        self.vel = np.zeros(self.n_dof)
+        self.acc = np.zeros(self.n_dof)
+        self.remaining = 0.0
+
+    def plan(self, target_pos: Vec, target_vel: Vec, speed: Vec, min_duration: float = 0.0) -> float:
+        """Plan from the current set point; returns the time to reach the target.
+
+        `min_duration` stretches the trajectory so that it arrives no earlier,
+        which is how the arm meets a moving part at the part's own time.
+        """
+        self._inp.minimum_duration = min_duration if min_duration > 0 else None
+        try:
+            return self._calculate(target_pos, target_vel, speed, self._traj, commit=True)
+        finally:
+            self._inp.minimum_duration = None
+
+    def plan_velocity(self, target_vel: Vec, speed: Vec) -> float:
+        """Plan towards a joint velocity (velocity interface): used to track moving parts."""
+        self._inp.control_interface = ruckig.ControlInterface.Velocity
+        try:
+            return self._calculate(self.pos, target_vel, speed, self._traj, commit=True)
+        finally:
+            self._inp.control_interface = ruckig.ControlInterface.Position
+
+    def duration(self, target_pos: Vec, target_vel: Vec, speed: Vec) -> float:
+        """Time the trajectory to this target would take, without committing to it."""
+        return self._calculate(target_pos, target_vel, speed, self._probe, commit=False)
+
+    def _calculate(self, target_pos: Vec, target_vel: Vec, speed: Vec, traj: ruckig.Trajectory, commit: bool) -> float:
+        s = np.clip(speed, 0.05, 1.0)
+        vmax = s * specs.JOINT_SPEED_LIMIT
+        inp = self._inp
+        inp.current_position = self.pos.tolist()
+        inp.current_velocity = self.vel.tolist()
+        inp.current_acceleration = self.acc.tolist()
+        inp.target_position = np.asarray(target_pos, dtype=np.float64).tolist()
+        # A target velocity above this tick's limit is not reachable: cap it.
+        inp.target_velocity = np.clip(target_vel, -0.95 * vmax, 0.95 * vmax).tolist()
+        inp.target_acceleration = [0.0] * self.n_dof
+        inp.max_velocity = vmax.tolist()
+        # Ruckig's synchronisation can fail numerically right at a limit; then the
+        # joints are planned independently, and as a last resort with a little
+        # more acceleration headroom (the drives have it; the limits are soft).
+        for relax in (1.0, 1.25, 2.0):
+            inp.max_acceleration = (ACCEL_LIMIT * s * s * relax).tolist()
+            inp.max_jerk = (JERK_LIMIT * s * s * s * relax).tolist()
+            for sync in (ruckig.Synchronization.Time, ruckig.Synchronization.No):
+                inp.synchronization = sync
+                try:
+                    result = self._otg.calculate(inp, traj)
+                except ruckig.RuckigError:
+                    continue
+                if result in (ruckig.Result.Working, ruckig.Result.Finished):
+                    if commit:
+                        self.remaining = float(traj.duration)
+                        self.fallbacks += int(relax > 1.0 or sync != ruckig.Synchronization.Time)
+                    return float(traj.duration)
+        raise RuntimeError(f"trajectory generation failed from {self.pos} to {target_pos}")
+
+    def sample(self, times: Vec, out_pos: Vec, out_vel: Vec, out_acc: Vec) -> None:
+        """Fill set points at `times` (s from now); beyond the end the target is held."""
+        traj = self._traj
+        dur = traj.duration
+        for k, t in enumerate(times):
+            p, v, a = traj.at_time(min(float(t), dur))
+            if t > dur:
+                # Past the end the target keeps moving at its final velocity.
+                p = [pi + vi * (t - dur) for pi, vi in zip(p, v, strict=True)]
+            out_pos[k] = p
+            out_vel[k] = v
+            out_acc[k] = a if t <= dur else 0.0
+
+    def advance(self, dt: float, pos: Vec, vel: Vec, acc: Vec) -> None:
+        """Make the state at the end of the tick the new current set point."""
+        self.pos = pos.copy()
+        self.vel = vel.copy()
+        self.acc = acc.copy()
+        self.remaining = max(0.0, self.remaining - dt)

@@ -1,0 +1,84 @@
+"""A person who walks into the cell through the access gate at random times.
+
+Visits follow a Poisson process. Each visit walks from outside the barrier to
+a random stopping point behind the robot (between 0.4 m and 1.0 m from the
+base, so some visits reach into the restricted zone), waits, and walks out.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+WALK_SPEED = 1.2  # m/s
+OUTSIDE = np.array([-1.8, 0.0])
+GATE = np.array([-1.3, 0.0])
+
+
+@dataclass(frozen=True)
+class Visit:
+    start: float
+    stop_xy: tuple[float, float]
+    dwell: float
+
+    def _legs(self) -> tuple[float, float, float]:
+        d1 = float(np.linalg.norm(GATE - OUTSIDE))
+        d2 = float(np.linalg.norm(np.array(self.stop_xy) - GATE))
+        return d1 / WALK_SPEED, d2 / WALK_SPEED, self.dwell
+
+    @property
+    def end(self) -> float:
+        t1, t2, dw = self._legs()
+        return self.start + 2 * (t1 + t2) + dw
+
+    def position(self, t: float) -> np.ndarray | None:
+        """Floor position at time t, or None when outside the cell."""
+        t1, t2, dw = self._legs()
+        s = t - self.start
+        stop = np.array(self.stop_xy)
+        if s < 0 or s > 2 * (t1 + t2) + dw:
+            return None
+        if s < t1:
+            return OUTSIDE + (GATE - OUTSIDE) * (s / t1)
+        s -= t1
+        if s < t2:
+            return GATE + (stop - GATE) * (s / t2)
+        s -= t2
+        if s < dw:
+            return stop
+        s -= dw
+        if s < t2:
+            return stop + (GATE - stop) * (s / t2)
+        s -= t2
+        return GATE + (OUTSIDE - GATE) * min(1.0, s / t1)
+
+
+def schedule(rng: np.random.Generator, mean_interval: float, horizon: float) -> list[Visit]:
+    """Poisson visits over [0, horizon); visits never overlap."""
+    visits: list[Visit] = []
+    t = float(rng.exponential(mean_interval))
+    while t < horizon:
+        radius = float(rng.uniform(0.4, 1.0))
+        angle = math.pi + float(rng.uniform(-0.35, 0.35))
+        v = Visit(t, (radius * math.cos(angle), radius * math.sin(angle)), float(rng.uniform(2.0, 6.0)))
+        visits.append(v)
+        t = v.end + float(rng.exponential(mean_interval))
+    return visits
+
+
+class Person:
+    """The person's position over time, parked outside when not visiting."""
+
+    PARKED = (-1.8, 0.0)
+
+    def __init__(self, visits: list[Visit]) -> None:
+        self.visits = visits
+
+    def position(self, t: float) -> tuple[float, float] | None:
+        for v in self.visits:
+            if v.start <= t <= v.end:
+                p = v.position(t)
+                return None if p is None else (float(p[0]), float(p[1]))
+        return None
