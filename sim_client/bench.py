@@ -78,7 +78,8 @@ def bench_full_scene(ticks: int = 400) -> dict[str, Any]:
     _reset_timers(cell)
     t0 = time.perf_counter()
     n = 0
-    for n in range(1, ticks + 1):
+    while n < ticks:
+        n += 1
         cell.step(action)
         if all(cell.part_pose(p.index)[0][1] > specs.BELT_Y_END for p in cell.parts if p.state == "belt"):
             break

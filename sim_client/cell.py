@@ -24,6 +24,7 @@ from sim_client.controller import Command, PickPlaceController, Sensed, Settings
 from sim_client.kpis import KpiAccumulator
 from sim_client.motion import ACCEL_LIMIT, JERK_LIMIT, JointInterpolator
 from sim_client.perception import Camera, Track
+from sim_client.safety import filter_action
 
 Vec = NDArray[np.float64]
 
@@ -47,6 +48,8 @@ SEPARATION_GEOMS: Final = (
 )
 OBJECT_CONTYPE: Final = 1
 OBJECT_CONAFFINITY: Final = 1 | 2 | 4 | 8 | 32
+#: Quiet time after which a collision monitor firing again counts as a new event, s.
+COLLISION_GAP: Final = 0.25
 PARTS_STATES: Final = ("queued", "belt", "held", "free", "placed", "misrouted", "dropped", "missed")
 
 
@@ -108,9 +111,6 @@ class Cell:
         self._park = [m.body_pos[b].copy() for b in self._obj_body]
         self._kp = m.actuator_gainprm[:6, 0].copy()
         self._kv = -m.actuator_biasprm[:6, 2].copy()
-        self._env_geoms = {m.geom(n).id for n in ("belt", "table_high", "table_medium", "table_low", "table_reject")}
-        self._env_geoms |= {i for i in range(m.ngeom) if m.geom_bodyid[i] == 0}
-        self._pad_geoms = {i for i in range(m.ngeom) if m.geom(i).name.startswith("pad_")}
         sensor_names = [m.sensor(i).name for i in range(m.nsensor)]
         adr = {n: int(m.sensor_adr[i]) for i, n in enumerate(sensor_names)}
         self._s_tau = slice(adr["tau_shoulder_pan"], adr["tau_shoulder_pan"] + 6)
@@ -118,10 +118,19 @@ class Cell:
         self._s_fj = slice(adr["f_jaw"], adr["f_jaw"] + 1)
         self._s_vj = slice(adr["v_finger_right"], adr["v_finger_right"] + 2)
         self._s_col = slice(adr["c_shoulder"], adr["c_gripper_person"] + 1)
-        self._col_names = sensor_names[sensor_names.index("c_shoulder") :]
+        self._col_names = sensor_names[sensor_names.index("c_shoulder") : sensor_names.index("c_gripper_person") + 1]
+        # Monitors that see the person: every arm link (they touch nothing else
+        # legitimately) and the gripper's person monitor.
+        self._col_person = np.array(
+            [not n.startswith("c_gripper_") or n == "c_gripper_person" for n in self._col_names]
+        )
+        # Normal components of the surface force monitors (3 values each, normal first).
+        self._s_surface = np.array(
+            [adr[n] for n in ("f_belt", "f_table_high", "f_table_medium", "f_table_low", "f_table_reject")]
+        )
         # Per-tick buffers.
         n = self.n_sub
-        self._times = (np.arange(n) + 1) * cfg.sim_dt
+        self._times: Vec = (np.arange(n, dtype=np.float64) + 1) * cfg.sim_dt
         self._sp_pos = np.zeros((n, 6))
         self._sp_vel = np.zeros((n, 6))
         self._sp_acc = np.zeros((n, 6))
@@ -132,12 +141,12 @@ class Cell:
         d = self.data
         self._qpos, self._qvel, self._ctrl, self._sensordata = d.qpos, d.qvel, d.ctrl, d.sensordata
         self._acc_buf = np.zeros((n + 1, 6))
+        self._full_m = np.zeros((m.nv, m.nv))
+        self._arm_block = np.ix_(self._arm_vadr, self._arm_vadr)
         self._obs_slices = {f.name: layout.OBSERVATION.slice(f.name) for f in layout.OBSERVATION.fields}
-        self._is_obj_geom = np.zeros(m.ngeom, dtype=bool)
-        self._is_env_geom = np.zeros(m.ngeom, dtype=bool)
+        self._obs_low, self._obs_high = layout.OBSERVATION.low, layout.OBSERVATION.high
+
         self._dist_fromto = np.zeros(6)
-        self._is_obj_geom[self._obj_geom] = True
-        self._is_env_geom[list(self._env_geoms)] = True
         self.interp = JointInterpolator()
         self.controller = PickPlaceController(cfg.ctrl_dt)
         self.weights = np.full(layout.N_OBJECTIVES, 1.0 / layout.N_OBJECTIVES)
@@ -187,7 +196,9 @@ class Cell:
         self.steps = 0
         self.kpi = KpiAccumulator(n_parts=specs.N_OBJECTS)
         self._prev_scores = np.zeros(layout.N_OBJECTIVES)
-        self._col_active = np.zeros(self._s_col.stop - self._s_col.start, dtype=bool)
+        self._col_last = np.full(self._s_col.stop - self._s_col.start, -math.inf)
+        self._pressed_last = -math.inf
+        self._contact_stop_until = -math.inf
         self._jaw_sp = 0.09
         self._last_cmd: Command | None = None
         self._grip_force = 40.0
@@ -252,11 +263,31 @@ class Cell:
             self._spawn_part(self._queue.pop(0))
 
     # --- one tick ----------------------------------------------------------------
-    def step(self, action: NDArray[Any], protective_stop: bool = False) -> TickResult:
-        """Advance 50 ms with a [-1, 1] action; returns the vector reward."""
+    def step(
+        self,
+        action: NDArray[Any],
+        protective_stop: bool = False,
+        speed_scale: float = 1.0,
+        belt_cap: float | None = None,
+    ) -> TickResult:
+        """Advance 50 ms with a [-1, 1] action; returns the vector reward.
+
+        `protective_stop`, `speed_scale` (on the joint speed limits) and `belt_cap`
+        come from a safety filter; with `CellConfig.safety_filter` the cell applies
+        sim_client.safety itself.
+        """
         cfg, m, d = self.cfg, self.model, self.data
+        if cfg.safety_filter:
+            verdict = filter_action(action, d.qpos[self._arm_qadr], self.person_radius)
+            action = verdict.action
+            protective_stop = protective_stop or verdict.protective_stop
+            speed_scale = min(speed_scale, verdict.speed_scale)
+            belt_cap = verdict.belt_cap if belt_cap is None else min(belt_cap, verdict.belt_cap or belt_cap)
         phys = layout.action_to_physical(action)
         settings = Settings.from_physical(phys)
+        settings.speed = settings.speed * max(0.0, min(1.0, speed_scale))
+        if belt_cap is not None:
+            settings.belt_speed = min(settings.belt_speed, belt_cap)
         self.protective_stop = protective_stop
         self._arrivals()
         self._update_person()
@@ -279,6 +310,7 @@ class Cell:
             tracks={i: tr for i, tr in self.tracks.items() if self.parts[i].state in ("belt", "held")},
         )
         was_stopped = self.controller.phase == "stopped"
+        protective_stop = protective_stop or self.time < self._contact_stop_until
         cmd, ev = self.controller.tick(sensed, settings, self.interp, protective_stop)
         if protective_stop and not was_stopped:
             self.kpi.protective_stops += 1
@@ -331,16 +363,8 @@ class Cell:
 
     def _arm_inertia(self) -> Vec:
         """The 6 x 6 joint-space inertia of the arm (incl. armature) at the current state."""
-        m, d = self.model, self.data
-        out = np.zeros((6, 6))
-        e = np.zeros(m.nv)
-        res = np.zeros(m.nv)
-        for j, dof in enumerate(self._arm_vadr):
-            e[:] = 0.0
-            e[dof] = 1.0
-            mujoco.mj_mulM(m, d, res, e)
-            out[:, j] = res[self._arm_vadr]
-        return out
+        mujoco.mj_fullM(self.model, self.data, self._full_m)
+        return self._full_m[self._arm_block]
 
     def _update_person(self) -> None:
         pos = self.person.position(self.time)
@@ -354,13 +378,12 @@ class Cell:
         cfg = self.cfg
         dt = cfg.ctrl_dt
         step = cfg.belt_accel * dt
-        self.belt_set += float(np.clip(set_point - self.belt_set, -step, step))
+        self.belt_set += min(step, max(-step, set_point - self.belt_set))
         # Ornstein-Uhlenbeck speed disturbance, clipped to +-belt_variation.
-        theta, sigma = 0.5, 0.5 * cfg.belt_variation
-        self.belt_disturbance += -theta * self.belt_disturbance * dt + sigma * math.sqrt(dt) * float(
-            self._rng_belt.normal()
-        )
-        self.belt_disturbance = float(np.clip(self.belt_disturbance, -cfg.belt_variation, cfg.belt_variation))
+        theta, sigma, lim = 0.5, 0.5 * cfg.belt_variation, cfg.belt_variation
+        dist = self.belt_disturbance - theta * self.belt_disturbance * dt
+        dist += sigma * math.sqrt(dt) * self._rng_belt.standard_normal()
+        self.belt_disturbance = min(lim, max(-lim, dist))
         self.belt_speed = max(0.0, self.belt_set * (1.0 + self.belt_disturbance))
 
     def _sense(self) -> None:
@@ -393,18 +416,27 @@ class Cell:
         k.accel_integral += float(((self._sp_acc / ACCEL_LIMIT) ** 2).sum()) * dt
         k.jerk_integral += float(((jerk / JERK_LIMIT) ** 2).sum()) * dt
         k.torque_integral += float(((tau / TORQUE_LIMIT) ** 2).sum()) * dt
-        # Collisions: count rising edges of each monitor within the tick.
+        # Collisions: a monitor that fires after at least COLLISION_GAP s of silence
+        # starts a new collision event (chattering contact is one event).
         col = rec[:, self._s_col] > 0
-        hit = col.any(axis=0)
-        for j in np.flatnonzero(hit) if hit.any() or self._col_active.any() else ():
-            prev = self._col_active[j]
-            rises = int(np.sum(col[1:, j] & ~col[:-1, j])) + int(col[0, j] and not prev)
-            if rises:
-                k.collisions += rises
+        hit: NDArray[np.bool_] = np.asarray(col.any(axis=0))
+        for j in np.flatnonzero(hit):
+            if self.time - self._col_last[j] > COLLISION_GAP:
+                k.collisions += 1
                 name = self._col_names[j]
-                k.collision_kinds[name] = k.collision_kinds.get(name, 0) + rises
-        self._col_active = col[-1].copy()
-        self._check_hard_contacts()
+                k.collision_kinds[name] = k.collision_kinds.get(name, 0) + 1
+            self._col_last[j] = self.time
+        # Touching a person trips the arm's own protective stop (contact detection),
+        # which holds until the contact has been clear for a second.
+        if hit[self._col_person].any():
+            self._contact_stop_until = self.time + 1.0
+        pressed = bool((np.abs(rec[:, self._s_surface]) > specs.CONTACT_FORCE_LIMIT).any())
+        if pressed and self.time - self._pressed_last > COLLISION_GAP:
+            k.collisions += 1
+            k.collision_kinds["part_force"] = k.collision_kinds.get("part_force", 0) + 1
+        if pressed:
+            self._pressed_last = self.time
+
         # Safety: speed and separation monitoring against the person.
         vel = np.zeros(6)
         mujoco.mj_objectVelocity(self.model, d, mujoco.mjtObj.mjOBJ_SITE, self._tcp, vel, 0)
@@ -438,22 +470,6 @@ class Cell:
             k.classified_ok += int(pred == self.parts[part].type_index)
         if ev.grasp_failed is not None:
             k.grasp_failures += 1
-
-    def _check_hard_contacts(self) -> None:
-        """A part pressed against the environment with more than 50 N is a collision."""
-        d = self.data
-        if d.ncon == 0:
-            return
-        geom = d.contact.geom
-        g1, g2 = geom[:, 0], geom[:, 1]
-        pair = (self._is_obj_geom[g1] & self._is_env_geom[g2]) | (self._is_obj_geom[g2] & self._is_env_geom[g1])
-        if not pair.any():
-            return
-        # The first constraint row of a contact is its normal force.
-        normal = d.efc_force[d.contact.efc_address[pair]]
-        if float(normal.max(initial=0.0)) > specs.CONTACT_FORCE_LIMIT:
-            self.kpi.collisions += 1
-            self.kpi.collision_kinds["part_force"] = self.kpi.collision_kinds.get("part_force", 0) + 1
 
     def _update_parts(self, ev: Any) -> None:
         """Ground-truth outcome of each part: held, placed, misrouted, dropped or missed."""
@@ -551,7 +567,7 @@ class Cell:
         ob[sl("progress")] = self.kpi.resolved / specs.N_OBJECTS
         ob[sl("elapsed")] = min(1.0, self.time / self.cfg.time_cap)
         ob[sl("weights")] = self.weights
-        return ob
+        return np.clip(ob, self._obs_low, self._obs_high)
 
     def info(self) -> dict[str, Any]:
         """Raw physical KPIs and the current scores."""

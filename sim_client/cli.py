@@ -16,6 +16,8 @@ from rich.table import Table
 
 app = typer.Typer(no_args_is_help=True)
 console = Console()
+if not console.is_terminal:
+    console = Console(width=160)  # logs and pipes get the whole table, not an 80-column squeeze
 
 
 def _fmt(v: Any, digits: int = 2) -> str:
@@ -109,6 +111,7 @@ def run(
 def bench(
     episodes: Annotated[int, typer.Option(min=1, help="Scripted episodes to time.")] = 3,
     seed: Annotated[int, typer.Option(help="First episode seed.")] = 2000,
+    full_scene_ticks: Annotated[int, typer.Option(min=10, help="Ticks of the all-parts-out scene.")] = 400,
     json_path: Annotated[Path | None, typer.Option("--json", help="Write the figures here.")] = None,
 ) -> None:
     """Control steps per second on one core: whole episodes, and a scene with all 12 parts out."""
@@ -117,7 +120,7 @@ def bench(
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
     ep = bench_episodes(episodes, seed)
-    full = bench_full_scene()
+    full = bench_full_scene(full_scene_ticks)
     table = Table(title="sim bench (one core)")
     for col in ("case", "control steps/s", "x real time", "physics us/step", "ms/control step"):
         table.add_column(col, justify="right")
@@ -161,7 +164,7 @@ def render(
     cell = Cell()
     cell.reset(seed)
     action = scripted_action()
-    for _ in range(int(round(time_s / cell.cfg.ctrl_dt))):
+    for _ in range(round(time_s / cell.cfg.ctrl_dt)):
         cell.step(action)
     renderer = CellRenderer(cell.model, width, height)
     save_png(renderer.render(cell.data), out)

@@ -30,11 +30,11 @@ class ObjectiveScales:
     """J per placement scoring 1."""
     energy_worst: float = 700.0
     """J per placement scoring 0."""
-    precision_worst: float = 12.0
+    precision_worst: float = 8.0
     """mean pose error in mm scoring 0 (0 mm scores 1)."""
-    wear_worst: float = 6.0
+    wear_worst: float = 10.0
     """wear index per placement scoring 0 (0 scores 1)."""
-    safety_scale: float = 2.0
+    safety_scale: float = 8.0
     """penalty-seconds that reduce the safety score to 1/e."""
     collision_penalty: float = 5.0
     """penalty-seconds added per collision event."""
@@ -68,6 +68,8 @@ class CellConfig:
     """mean time between the person's visits, s."""
     sleep: bool = True
     """let MuJoCo put resting parts to sleep (a pure speed-up)."""
+    safety_filter: bool = False
+    """apply speed-and-separation monitoring inside the cell (the service always does)."""
     scales: ObjectiveScales = field(default_factory=ObjectiveScales)
 
     @property
@@ -80,7 +82,7 @@ class CellConfig:
 
     @property
     def max_steps(self) -> int:
-        return int(round(self.time_cap / self.ctrl_dt))
+        return round(self.time_cap / self.ctrl_dt)
 
     def config_hash(self) -> str:
         """sha256 over this config and the MJCF assets: the archive's cell identity."""

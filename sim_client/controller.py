@@ -44,6 +44,14 @@ OPEN_SPEED: Final = 0.15
 OPEN_WIDTH: Final = 0.09
 #: Reference joint configuration (elbow up, tool down) that fixes the IK branch.
 Q_REFERENCE: Final = np.array([2.5, -1.4, 1.7, -1.8, -1.5708, 0.0])
+#: Working range of the base joint: the arm's azimuth stays within +-160 deg of the
+#: belt side, so it never sweeps through the rear access gate where people enter.
+#: (q1 runs about 170 deg ahead of the TCP azimuth on this branch.)
+BASE_WINDOW: Final = (0.18, 5.76)
+JOINT_WINDOW: Final = (
+    np.array([BASE_WINDOW[0], *([-2 * math.pi] * 5)]),
+    np.array([BASE_WINDOW[1], *([2 * math.pi] * 5)]),
+)
 MIN_TRACK_SAMPLES: Final = 3
 BELT_DECEL: Final = 0.5  # m/s^2, the belt's ramp
 HOLD_MARGIN: Final = 0.03  # m
@@ -126,9 +134,9 @@ class _Job:
     lift_target: Vec = field(default_factory=lambda: np.zeros(3))
     lead: float = 0.0  # time until the approach meets the part
     aligned: bool = False
-    z_t0: float | None = None
+    z_progress: float = 0.0  # s along the descent profile
     z_from: float = 0.0
-    z_dur: float = 0.3
+    z_dur: float = 0.0
 
 
 def _min_jerk(z0: float, z1: float, tau: float, duration: float) -> tuple[float, float]:
@@ -158,11 +166,12 @@ class PickPlaceController:
         self.jaw_target = OPEN_WIDTH
         self.stopped_from: str | None = None
         self.ticks_in_phase = 0
+        self.holding = False
         self._q_last = self.q_ready.copy()
 
     # --- kinematic helpers -------------------------------------------------------
     def _ik(self, pos: Vec, yaw: float, q_ref: Vec) -> Vec:
-        q = kin.inverse(kin.tool_down_pose(pos, yaw), q_ref, branch=self.branch)
+        q = kin.inverse(kin.tool_down_pose(pos, yaw), q_ref, branch=self.branch, limits=JOINT_WINDOW)
         if q is None:
             raise ValueError(f"pose out of reach: {pos}")
         return q
@@ -171,9 +180,9 @@ class PickPlaceController:
         """Jaw axis across the part's width, choosing the symmetric twin that turns the wrist least."""
         base = part_yaw + math.pi / 2
         best, best_cost = base, math.inf
-        for k in range(int(round(2 * math.pi / period))):
+        for k in range(round(2 * math.pi / period)):
             yaw = base + k * period
-            q = kin.inverse(kin.tool_down_pose(pos, yaw), q_ref, branch=self.branch)
+            q = kin.inverse(kin.tool_down_pose(pos, yaw), q_ref, branch=self.branch, limits=JOINT_WINDOW)
             if q is None:
                 continue
             cost = abs(q[5] - q_ref[5]) + 0.1 * float(np.sum(np.abs(q[:5] - q_ref[:5])))
@@ -187,7 +196,9 @@ class PickPlaceController:
         if vy == 0.0 and vz == 0.0:
             return q, np.zeros(6)
         h = 0.02
-        q2 = kin.inverse(kin.tool_down_pose(pos + np.array([0.0, vy * h, vz * h]), yaw), q, branch=self.branch)
+        q2 = kin.inverse(
+            kin.tool_down_pose(pos + np.array([0.0, vy * h, vz * h]), yaw), q, branch=self.branch, limits=JOINT_WINDOW
+        )
         return q, (np.zeros(6) if q2 is None else (q2 - q) / h)
 
     @staticmethod
@@ -209,9 +220,12 @@ class PickPlaceController:
             if tr.n < MIN_TRACK_SAMPLES:
                 continue
             _, y = tr.position(s.belt_travel)
-            # Rough time to reach it and grip it: the move plus descent and closing.
-            y_at_grasp = y + s.belt_speed * 1.2
-            if y_at_grasp > Y_PICK_MAX or y < Y_TRACK_MIN:
+            # Where it will be when gripped: about 1.2 s of travel, or, while the line
+            # stop holds the belt, only its stopping distance.
+            travel = s.belt_speed * 1.2
+            if self.holding:
+                travel = min(travel, s.belt_speed * s.belt_speed / (2 * BELT_DECEL))
+            if y + travel > Y_PICK_MAX or y < Y_TRACK_MIN:
                 continue
             if y > best_y:
                 best, best_y = i, y
@@ -239,7 +253,7 @@ class PickPlaceController:
             cmd = self._goto(self.q_ready, s)
         self._q_last = cmd.q_target
         self.ticks_in_phase = 0 if self.phase != before else self.ticks_in_phase + 1
-        cmd.belt_hold = self._belt_hold(s)
+        cmd.belt_hold = self.holding = self._belt_hold(s)
         return cmd, ev
 
     def _belt_hold(self, s: Sensed) -> bool:
@@ -313,13 +327,21 @@ class PickPlaceController:
             ev.cycle_started = True
         assert job is not None
 
+        if self.phase == "approach":
+            first = self._choose(s)
+            if first is not None and first != job.part:
+                # A part further down the belt would run out first: take that one.
+                self.job = None
+                self.phase = "idle"
+                return self._step(s, cfg, interp, ev)
         if self.phase in ("approach", "descend", "grasp"):
-            tr = s.tracks.get(job.part)
-            if tr is None:
+            tracked = s.tracks.get(job.part)
+            if tracked is None:
                 # The part left the belt (picked up by accident, knocked off): give up.
                 self.job = None
                 self.phase = "idle"
                 return self._goto(self.q_ready, s)
+            tr = tracked
             job.dims = tr.dims.copy()
             x, y = tr.position(s.belt_travel)
             gz = self.grasp_z(job.dims[2])
@@ -343,17 +365,23 @@ class PickPlaceController:
                 # Line up over the part at hover height first (with hysteresis, so a
                 # wobble of the estimate does not bounce the jaws), then go down along
                 # a minimum-jerk height profile that ends at rest on the grasp height.
+                # The profile only advances while the jaws are over the part; if the
+                # part gets away it pauses, and backs up when far off.
                 off = float(np.hypot(s.tcp_pos[0] - x, s.tcp_pos[1] - y))
-                job.aligned = (job.aligned and off < 0.02) or off < 0.012
-                if job.aligned and job.z_t0 is None:
-                    job.z_t0, job.z_from = s.t, float(s.tcp_pos[2])
+                job.aligned = (job.aligned and off < 0.006) or off < 0.004
+                if job.z_dur <= 0.0:
+                    job.z_from = self.hover_z(job.dims[2], cfg.clearance)
                     # Peak acceleration of the profile, 5.77 dz / T^2, kept to DESCEND_ACCEL s^2.
                     sc = float(np.clip(np.mean(cfg.speed[:3]), 0.1, 1.0))
                     job.z_dur = max(0.15, math.sqrt(5.77 * abs(job.z_from - gz) / (DESCEND_ACCEL * sc * sc)))
-                if job.z_t0 is None:
-                    zt, vz = self.hover_z(job.dims[2], cfg.clearance), 0.0
-                else:
-                    zt, vz = _min_jerk(job.z_from, gz, (s.t + self.ctrl_dt - job.z_t0) / job.z_dur, job.z_dur)
+                if self.phase == "descend":
+                    if job.aligned:
+                        job.z_progress = min(job.z_dur, job.z_progress + self.ctrl_dt)
+                    elif off > 0.012:
+                        job.z_progress = max(0.0, job.z_progress - self.ctrl_dt)
+                zt, vz = _min_jerk(job.z_from, gz, job.z_progress / job.z_dur, job.z_dur)
+                if not job.aligned:
+                    vz = 0.0
                 # Feed-forward of the target's own velocity, plus a pull on the error
                 # between where the target and the set point will be at the tick's end.
                 ahead = np.array([x, y + s.belt_speed * self.ctrl_dt, zt])
@@ -371,13 +399,7 @@ class PickPlaceController:
                 settled = remaining < 2 * self.ctrl_dt  # the wrist has turned to the part's yaw too
                 if settled and upstream < s.belt_speed / TRACK_GAIN + 0.005 and abs(float(s.tcp_pos[0]) - x) < 0.015:
                     self.phase = "descend"
-            elif (
-                self.phase == "descend"
-                and job.z_t0 is not None
-                and s.t - job.z_t0 >= job.z_dur
-                and err_xy < 0.004
-                and err_z < 0.002
-            ):
+            elif self.phase == "descend" and job.z_progress >= job.z_dur and err_xy < 0.0025 and err_z < 0.002:
                 self.phase = "grasp"
                 self.jaw_target = -0.06  # squeeze: the servo saturates at the grip force
             elif self.phase == "grasp":
@@ -387,18 +409,22 @@ class PickPlaceController:
                     ev.grasp_failed = job.part
                     self.jaw_target = min(specs.JAW_STROKE, width + JAW_MARGIN)
                     self.phase = "descend"
-                    job.z_t0, job.aligned, job.stable_ticks = None, False, 0
+                    job.z_progress, job.aligned, job.stable_ticks = 0.0, False, 0
                 elif closed_on_part and abs(s.jaw_speed) < 0.002 and s.jaw_force > 0.7 * cfg.grip_force:
                     job.stable_ticks += 1
                     if job.stable_ticks >= 2:
                         self.phase = "lift"
-                        # Lift until the part's bottom clears the belt by the clearance.
-                        job.lift_target = s.tcp_pos + np.array([0.0, 0.5 * s.belt_speed * 0.4, 0.0])
-                        job.lift_target[2] = gz + cfg.clearance
                         pred = classify(job.dims)
                         job.station = station_of(pred)
                         job.slot = self.occupancy[job.station]
                         ev.classified = (job.part, pred)
+                        # Lift straight up to the transport height, where the part's bottom
+                        # clears, by the clearance, the parts still on the belt and those on
+                        # any station (the way to a rear table passes over a front one).
+                        on_belt = max((float(t.dims[2]) for i, t in s.tracks.items() if i != job.part), default=0.0)
+                        obstacle = max(on_belt, *self.station_height.values())
+                        job.lift_target = s.tcp_pos + np.array([0.0, 0.5 * s.belt_speed * 0.4, 0.0])
+                        job.lift_target[2] = gz + cfg.clearance + obstacle
             rate = CLOSE_SPEED if self.phase == "grasp" else OPEN_SPEED
             return Command(
                 q, qd, self.jaw_target, rate, self.phase, velocity_mode=velocity_mode, min_duration=min_duration
@@ -417,14 +443,17 @@ class PickPlaceController:
         place = np.array([sx, sy, gz + PLACE_GAP])
         # Over a station the carried part's bottom clears the tallest part already there.
         above = place + np.array([0.0, 0.0, self.station_height[job.station or "high"] + cfg.clearance])
+        # Arrive over the slot no lower than the transport height, so the path never dips.
+        above[2] = max(above[2], float(job.lift_target[2]))
         clear = np.array([sx, sy, self.hover_z(job.dims[2], cfg.clearance) + PLACE_GAP])
-        period = specs.OBJECT_TYPES[classify(job.dims)].symmetry
 
         if self.phase == "lift":
             q = self._ik(job.lift_target, job.yaw, s.q_setpoint)
             if remaining < 1.5 * self.ctrl_dt:
                 self.phase = "transport"
-                job.yaw = self._tool_yaw(specs.PLACE_YAW, period, s.q_setpoint, above)
+                # Set down with the jaws along y whatever the part's symmetry: the slot
+                # rows leave room for the open fingers only in that direction.
+                job.yaw = self._tool_yaw(specs.PLACE_YAW, math.pi, s.q_setpoint, above)
             return Command(q, np.zeros(6), self.jaw_target, CLOSE_SPEED, self.phase)
         if self.phase == "transport":
             q = self._ik(above, job.yaw, s.q_setpoint)

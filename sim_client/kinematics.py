@@ -162,12 +162,15 @@ def nearest_solution(
     sols: list[NDArray[np.float64]],
     q_ref: NDArray[np.float64],
     weights: NDArray[np.float64] | None = None,
+    limits: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None,
 ) -> NDArray[np.float64] | None:
     """The solution closest to q_ref, unwrapping each joint by 2*pi within its limits."""
     two_pi = 2 * math.pi
     ref = q_ref.tolist()
     w = [1.0] * 6 if weights is None else weights.tolist()
-    lo, hi = JOINT_LOWER.tolist(), JOINT_UPPER.tolist()
+    lo, hi = (
+        (JOINT_LOWER.tolist(), JOINT_UPPER.tolist()) if limits is None else (limits[0].tolist(), limits[1].tolist())
+    )
     best: list[float] | None = None
     best_cost = math.inf
     for sol in sols:
@@ -194,10 +197,11 @@ def inverse(
     q_ref: NDArray[np.float64],
     weights: NDArray[np.float64] | None = None,
     branch: Branch | None = None,
+    limits: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None,
 ) -> NDArray[np.float64] | None:
-    """The IK solution nearest to q_ref (on `branch`, if given), or None when out of reach."""
+    """The IK solution nearest to q_ref (on `branch`, within `limits`), or None when out of reach."""
     sols = [q for _, q in inverse_branches(tcp_pose, branch)]
-    return nearest_solution(sols, q_ref, weights)
+    return nearest_solution(sols, q_ref, weights, limits)
 
 
 def branch_of(q: NDArray[np.float64]) -> Branch:

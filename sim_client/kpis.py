@@ -72,14 +72,15 @@ class KpiAccumulator:
         minutes = max(self.t, 1.0) / 60.0
         out[0] = _clip01(n / minutes / s.throughput_max)
         if self.cycles:
-            c = float(np.mean(self.cycles))
+            c = math.fsum(self.cycles) / len(self.cycles)
             out[1] = _clip01((s.cycle_worst - c) / (s.cycle_worst - s.cycle_best))
         if n:
             e = self.energy / n
             out[2] = _clip01((s.energy_worst - e) / (s.energy_worst - s.energy_best))
             out[4] = _clip01(1.0 - (self.wear_index / n) / s.wear_worst)
         if self.pose_errors_mm:
-            out[3] = _clip01(1.0 - float(np.mean(self.pose_errors_mm)) / s.precision_worst)
+            mean_err = math.fsum(self.pose_errors_mm) / len(self.pose_errors_mm)
+            out[3] = _clip01(1.0 - mean_err / s.precision_worst)
         out[5] = math.exp(-self.safety_cost(s) / s.safety_scale)
         return out
 

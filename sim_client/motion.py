@@ -73,7 +73,7 @@ class JointInterpolator:
         return self._calculate(target_pos, target_vel, speed, self._probe, commit=False)
 
     def _calculate(self, target_pos: Vec, target_vel: Vec, speed: Vec, traj: ruckig.Trajectory, commit: bool) -> float:
-        s = np.clip(speed, 0.05, 1.0)
+        s = np.clip(speed, 0.01, 1.0)
         vmax = s * specs.JOINT_SPEED_LIMIT
         inp = self._inp
         inp.current_position = self.pos.tolist()
@@ -104,17 +104,19 @@ class JointInterpolator:
         raise RuntimeError(f"trajectory generation failed from {self.pos} to {target_pos}")
 
     def sample(self, times: Vec, out_pos: Vec, out_vel: Vec, out_acc: Vec) -> None:
-        """Fill set points at `times` (s from now); beyond the end the target is held."""
+        """Fill set points at `times` (s from now, increasing); beyond the end the target is held."""
         traj = self._traj
         dur = traj.duration
-        for k, t in enumerate(times):
-            p, v, a = traj.at_time(min(float(t), dur))
-            if t > dur:
-                # Past the end the target keeps moving at its final velocity.
-                p = [pi + vi * (t - dur) for pi, vi in zip(p, v, strict=True)]
-            out_pos[k] = p
-            out_vel[k] = v
-            out_acc[k] = a if t <= dur else 0.0
+        at = traj.at_time
+        rows = np.array([at(t if t < dur else dur) for t in times.tolist()])  # (n, 3, dof)
+        out_pos[:] = rows[:, 0]
+        out_vel[:] = rows[:, 1]
+        out_acc[:] = rows[:, 2]
+        late = times > dur
+        if late.any():
+            # Past the end the target keeps moving at its final velocity.
+            out_pos[late] += out_vel[late] * (times[late] - dur)[:, None]
+            out_acc[late] = 0.0
 
     def advance(self, dt: float, pos: Vec, vel: Vec, acc: Vec) -> None:
         """Make the state at the end of the tick the new current set point."""

@@ -1,8 +1,8 @@
 """A person who walks into the cell through the access gate at random times.
 
 Visits follow a Poisson process. Each visit walks from outside the barrier to
-a random stopping point behind the robot (between 0.4 m and 1.0 m from the
-base, so some visits reach into the restricted zone), waits, and walks out.
+a random stopping point behind the robot in the collaborative zone (0.55 m to
+1.0 m from the base), waits, and walks out.
 """
 
 from __future__ import annotations
@@ -24,8 +24,8 @@ class Visit:
     dwell: float
 
     def _legs(self) -> tuple[float, float, float]:
-        d1 = float(np.linalg.norm(GATE - OUTSIDE))
-        d2 = float(np.linalg.norm(np.array(self.stop_xy) - GATE))
+        d1 = math.dist(GATE, OUTSIDE)
+        d2 = math.dist(self.stop_xy, GATE)
         return d1 / WALK_SPEED, d2 / WALK_SPEED, self.dwell
 
     @property
@@ -34,7 +34,7 @@ class Visit:
         return self.start + 2 * (t1 + t2) + dw
 
     def position(self, t: float) -> np.ndarray | None:
-        """Floor position at time t, or None when outside the cell."""
+        """Floor position at time t, or None when outside the walk."""
         t1, t2, dw = self._legs()
         s = t - self.start
         stop = np.array(self.stop_xy)
@@ -60,7 +60,7 @@ def schedule(rng: np.random.Generator, mean_interval: float, horizon: float) -> 
     visits: list[Visit] = []
     t = float(rng.exponential(mean_interval))
     while t < horizon:
-        radius = float(rng.uniform(0.4, 1.0))
+        radius = float(rng.uniform(0.55, 1.0))
         angle = math.pi + float(rng.uniform(-0.35, 0.35))
         v = Visit(t, (radius * math.cos(angle), radius * math.sin(angle)), float(rng.uniform(2.0, 6.0)))
         visits.append(v)
@@ -75,10 +75,11 @@ class Person:
 
     def __init__(self, visits: list[Visit]) -> None:
         self.visits = visits
+        self._ends = [v.end for v in visits]
 
     def position(self, t: float) -> tuple[float, float] | None:
-        for v in self.visits:
-            if v.start <= t <= v.end:
+        for v, end in zip(self.visits, self._ends, strict=True):
+            if v.start <= t <= end:
                 p = v.position(t)
                 return None if p is None else (float(p[0]), float(p[1]))
         return None

@@ -26,7 +26,7 @@
 
   <default>
     <default class="env">
-      <geom contype="2" conaffinity="13" friction="0.5 0.005 0.0001" rgba="0.55 0.55 0.55 1"/>
+      <geom contype="2" conaffinity="13" friction="0.5 0.005 0.0001"/>
     </default>
     <default class="object">
       <!-- ABS on belt/table: mu 0.5 (static; MuJoCo has one Coulomb coefficient),
@@ -52,7 +52,7 @@
 
   <worldbody>
     <light name="top" pos="0 0 3" dir="0 0 -1" diffuse="0.6 0.6 0.6" castshadow="true"/>
-    <camera name="overview" pos="1.55 -1.45 1.55" mode="targetbody" target="base" fovy="50"/>
+    <camera name="overview" pos="1.05 -0.85 1.55" mode="targetbody" target="base" fovy="60"/>
     <geom name="floor" class="env" contype="32" conaffinity="1" type="plane" size="2 2 0.05" material="floor"/>
     <geom name="pedestal" class="env" type="cylinder" size="0.09 0.195" pos="0 0 0.195"
           rgba="0.3 0.3 0.32 1"/>
@@ -145,5 +145,12 @@
     <contact name="c_gripper_world" subtree1="gripper" body2="world" data="found"/>
     <contact name="c_gripper_belt" subtree1="gripper" body2="belt" data="found"/>
     <contact name="c_gripper_person" subtree1="gripper" body2="person" data="found"/>
+    <!-- Largest contact force on each supporting surface: a part pressed onto a table
+         or the belt with more than 50 N is a collision. -->
+    <contact name="f_belt" geom1="belt" data="force" reduce="maxforce"/>
+    <contact name="f_table_high" geom1="table_high" data="force" reduce="maxforce"/>
+    <contact name="f_table_medium" geom1="table_medium" data="force" reduce="maxforce"/>
+    <contact name="f_table_low" geom1="table_low" data="force" reduce="maxforce"/>
+    <contact name="f_table_reject" geom1="table_reject" data="force" reduce="maxforce"/>
   </sensor>
 </mujoco>

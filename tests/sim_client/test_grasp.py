@@ -1,0 +1,106 @@
+"""Parts are held by pad friction alone, and a grip too weak for the acceleration slips."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+import pytest
+
+from sim_client import kinematics as kin
+from sim_client import specs
+from sim_client.cell import Cell
+from sim_client.config import CellConfig
+from sim_client.scripted import scripted_action
+
+
+def _cell_holding_a_part() -> tuple[Cell, int]:
+    cell = Cell(CellConfig(person_enabled=False))
+    cell.reset(1000)
+    action = scripted_action()
+    for _ in range(2000):
+        cell.step(action)
+        job = cell.controller.job
+        if cell.controller.phase == "transport" and job is not None and cell.parts[job.part].state == "held":
+            return cell, job.part
+    raise AssertionError("the scripted controller never lifted a part")
+
+
+def _offset_in_tool(cell: Cell, part: int) -> np.ndarray:
+    d = cell.data
+    rot = d.site_xmat[cell._tcp].reshape(3, 3)
+    return rot.T @ (d.xpos[cell._obj_body[part]] - d.site_xpos[cell._tcp])
+
+
+def _fast_lift(cell: Cell, part: int, grip_force: float, accel: float) -> float:
+    """Accelerate the TCP straight up at `accel`; return how far the part moved in the jaws (m)."""
+    m, d = cell.model, cell.data
+    m.actuator_forcerange[cell._jaw_act] = (-grip_force, grip_force)
+    d.ctrl[6] = -0.06  # keep squeezing
+    # Let the new force limit settle before the move.
+    for _ in range(100):
+        mujoco.mj_step(m, d)
+    start = _offset_in_tool(cell, part)
+    q = d.qpos[cell._arm_qadr].copy()
+    pose = kin.forward(q)
+    yaw = float(np.arctan2(pose[1, 0], pose[0, 0]))
+    dt = m.opt.timestep
+    duration = 0.12
+    for k in range(int(duration / dt) + 100):
+        t = min(k * dt, duration)
+        target = pose[:3, 3] + np.array([0.0, 0.0, 0.5 * accel * t * t])
+        qk = kin.inverse(kin.tool_down_pose(target, yaw), q)
+        assert qk is not None
+        q = qk
+        d.ctrl[:6] = q
+        mujoco.mj_step(m, d)
+    return float(np.linalg.norm(_offset_in_tool(cell, part) - start))
+
+
+def test_model_has_no_welds_or_equalities() -> None:
+    m = Cell().model
+    assert m.neq == 0
+    for i in range(12):
+        assert m.jnt_type[m.body_jntadr[m.body(f"obj_{i}").id]] == mujoco.mjtJoint.mjJNT_FREE
+
+
+def test_held_part_is_constrained_by_contacts_only() -> None:
+    cell, part = _cell_holding_a_part()
+    d, m = cell.data, cell.model
+    pad_contacts = 0
+    for i in range(d.ncon):
+        c = d.contact[i]
+        names = {m.geom(int(c.geom[0])).name, m.geom(int(c.geom[1])).name}
+        if f"obj_{part}" in names:
+            other = (names - {f"obj_{part}"}).pop()
+            assert other.startswith("pad_"), f"a held part touches {other}"
+            pad_contacts += 1
+    assert pad_contacts >= 4
+    allowed = {
+        int(mujoco.mjtConstraint.mjCNSTR_CONTACT_ELLIPTIC),
+        int(mujoco.mjtConstraint.mjCNSTR_LIMIT_JOINT),
+        int(mujoco.mjtConstraint.mjCNSTR_LIMIT_TENDON),
+    }
+    assert {int(t) for t in d.efc_type} <= allowed
+
+
+def test_nominal_grip_holds_through_a_fast_move() -> None:
+    cell, part = _cell_holding_a_part()
+    moved = _fast_lift(cell, part, grip_force=40.0, accel=8.0)
+    assert moved < 0.002, f"part moved {1000 * moved:.2f} mm in a 40 N grip"
+
+
+def test_grip_below_coulomb_minimum_slips() -> None:
+    cell, part = _cell_holding_a_part()
+    mass = specs.OBJECT_TYPES[specs.OBJECT_BODY_TYPES[part]].mass
+    accel = 8.0
+    f_min = specs.min_grip_force(mass, accel)
+    assert 0.0 < f_min < specs.GRIP_FORCE_RANGE[0], "the Coulomb minimum sits below the RG2 20 N floor"
+    moved = _fast_lift(cell, part, grip_force=0.5 * f_min, accel=accel)
+    assert moved > 0.005, f"part moved only {1000 * moved:.2f} mm at half the Coulomb minimum force"
+
+
+@pytest.mark.parametrize("accel", [2.0, 8.0])
+def test_coulomb_minimum_formula(accel: float) -> None:
+    # 2 mu F >= m (g + a): the two pads share the load.
+    f = specs.min_grip_force(0.125, accel, mu=0.6)
+    assert 2 * 0.6 * f == pytest.approx(0.125 * (9.81 + accel))
