@@ -136,7 +136,11 @@ def _resolve_files(root: Path, manifest: Manifest, mpath: Path) -> dict[str, tup
     for e in manifest.entries:
         if e.file not in groups:
             p = root / e.file
-            if not p.resolve().is_relative_to(base):
+            try:
+                inside = p.resolve().is_relative_to(base)
+            except (OSError, RuntimeError) as exc:  # symlink loops: RuntimeError before Python 3.13
+                raise ManifestError(f"entry {e.id!r}: cannot resolve file {e.file!r}: {exc}", mpath) from None
+            if not inside:
                 raise ManifestError(f"entry {e.id!r}: file {e.file!r} resolves outside the archive", mpath)
             groups[e.file] = (p, [])
         groups[e.file][1].append(e)
