@@ -150,6 +150,12 @@ def _resolve_files(root: Path, manifest: Manifest, mpath: Path) -> dict[str, tup
     return groups
 
 
+def _offenders(out: NDArray[np.float32], mask: NDArray[np.bool_]) -> str:
+    idx = np.flatnonzero(mask)
+    shown = ", ".join(f"[{i}] = {out[i]:.4g}" for i in idx[:5])
+    return shown + (f" (+{len(idx) - 5} more)" if len(idx) > 5 else "")
+
+
 def _warm_up(entry: LoadedEntry, obs: NDArray[np.float32], n_action: int, path: Path) -> None:
     try:
         out = entry.act(obs)
@@ -158,13 +164,13 @@ def _warm_up(entry: LoadedEntry, obs: NDArray[np.float32], n_action: int, path: 
     if out.shape != (n_action,):
         raise GraphShapeError(f"entry {entry.id!r}: warm-up output shape {out.shape}, expected ({n_action},)", path)
     if not np.all(np.isfinite(out)):
-        bad = np.flatnonzero(~np.isfinite(out)).tolist()
-        raise NonFiniteOutputError(f"entry {entry.id!r}: warm-up action is not finite at index {bad}: {out}", path)
-    lim = 1.0 + BOUND_TOLERANCE
-    if np.any(np.abs(out) > lim):
-        bad = np.flatnonzero(np.abs(out) > lim).tolist()
+        raise NonFiniteOutputError(
+            f"entry {entry.id!r}: warm-up action is not finite at {_offenders(out, ~np.isfinite(out))}", path
+        )
+    outside = np.abs(out) > 1.0 + BOUND_TOLERANCE
+    if np.any(outside):
         raise OutputOutOfBoundsError(
-            f"entry {entry.id!r}: warm-up action outside [-1, 1] at index {bad}: {out[bad].tolist()}", path
+            f"entry {entry.id!r}: warm-up action outside [-1, 1] at {_offenders(out, outside)}", path
         )
 
 

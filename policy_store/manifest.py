@@ -238,7 +238,9 @@ def parse_manifest(data: Any, path: str | Path | None = None) -> Manifest:
     try:
         manifest = Manifest.model_validate(data)
     except ValidationError as exc:
-        problems = [f"{_loc(tuple(err['loc']), data)}: {err['msg']}" for err in exc.errors()]
+        problems = [
+            f"{_loc(tuple(err['loc']), data)}: {err['msg'].removeprefix('Value error, ')}" for err in exc.errors()
+        ]
         more = f" (+{len(problems) - 5} more)" if len(problems) > 5 else ""
         raise ManifestError("; ".join(problems[:5]) + more, path) from None
     check_entry_weights(manifest, path)
