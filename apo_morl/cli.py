@@ -1,15 +1,17 @@
 """`apo-morl`: one command line with a group of subcommands per package.
 
-Each group is imported lazily from its own package, so `apo-morl serve` never
-imports the trainer (or torch) and `apo-morl sim` never imports the service.
+Each package's commands import their heavy dependencies only when they run, so
+`apo-morl serve` never imports the trainer (or torch) and `apo-morl sim` never
+imports the service.
 """
 
 from __future__ import annotations
 
 import typer
-from typer.core import TyperGroup
 
+from policy_store import cli as store_cli
 from sim_client.cli import app as sim_app
+from training import cli as training_cli
 
 app = typer.Typer(
     name="apo-morl",
@@ -18,11 +20,15 @@ app = typer.Typer(
     add_completion=False,
 )
 app.add_typer(sim_app, name="sim", help="Run, benchmark and render the simulated cell.")
+app.command("train")(training_cli.train)
+app.command("export")(training_cli.export)
+app.command("compare")(training_cli.compare)
+
+bench_app = typer.Typer(no_args_is_help=True, help="Benchmarks that print numbers.")
+bench_app.command("store")(store_cli.store)
+app.add_typer(bench_app, name="bench")
 
 
 def main() -> None:
     """Console entry point."""
     app()
-
-
-__all__ = ["TyperGroup", "app", "main"]

@@ -238,7 +238,10 @@ class PickPlaceController:
             if self.phase != "stopped":
                 self.stopped_from = self.phase
                 self.phase = "stopped"
-            return self._hold(s, brake=True), ev
+            cmd = self._hold(s, brake=True)
+            # The line stop keeps watching: parts must not run off while the arm is stopped.
+            cmd.belt_hold = self.holding = self._belt_hold(s)
+            return cmd, ev
         if self.phase == "stopped":
             self.phase = self.stopped_from or "idle"
             self.stopped_from = None

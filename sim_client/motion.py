@@ -22,6 +22,7 @@ from sim_client import specs
 #: scaling of the same path (what a UR speed slider does).
 ACCEL_LIMIT: Final = np.array([8.0, 8.0, 8.0, 12.0, 12.0, 12.0])
 JERK_LIMIT: Final = np.array([400.0, 400.0, 400.0, 800.0, 800.0, 800.0])
+MIN_TIME_SCALE: Final = 0.1
 
 Vec = NDArray[np.float64]
 
@@ -40,6 +41,8 @@ class JointInterpolator:
         self.acc = np.zeros(n_dof)
         self.remaining = 0.0
         self.fallbacks = 0
+        self.failures = 0
+        self._holding = False
 
     def reset(self, q: Vec) -> None:
         """Hold still at q."""
@@ -74,6 +77,10 @@ class JointInterpolator:
 
     def _calculate(self, target_pos: Vec, target_vel: Vec, speed: Vec, traj: ruckig.Trajectory, commit: bool) -> float:
         s = np.clip(speed, 0.01, 1.0)
+        # Time scaling (a ~ s^2, j ~ s^3) holds over the policy's range (s >= 0.1);
+        # below it only the velocity shrinks (a safety filter's reduced speed), which
+        # keeps Ruckig's durations within its numerical range.
+        sa = np.maximum(s, MIN_TIME_SCALE)
         vmax = s * specs.JOINT_SPEED_LIMIT
         inp = self._inp
         inp.current_position = self.pos.tolist()
@@ -88,23 +95,36 @@ class JointInterpolator:
         # joints are planned independently, and as a last resort with a little
         # more acceleration headroom (the drives have it; the limits are soft).
         for relax in (1.0, 1.25, 2.0):
-            inp.max_acceleration = (ACCEL_LIMIT * s * s * relax).tolist()
-            inp.max_jerk = (JERK_LIMIT * s * s * s * relax).tolist()
+            inp.max_acceleration = (ACCEL_LIMIT * sa * sa * relax).tolist()
+            inp.max_jerk = (JERK_LIMIT * sa * sa * sa * relax).tolist()
             for sync in (ruckig.Synchronization.Time, ruckig.Synchronization.No):
                 inp.synchronization = sync
                 try:
                     result = self._otg.calculate(inp, traj)
-                except ruckig.RuckigError:
+                except (ruckig.RuckigError, ValueError):
+                    # ValueError: an error code the Python binding has no enum member for.
                     continue
                 if result in (ruckig.Result.Working, ruckig.Result.Finished):
                     if commit:
                         self.remaining = float(traj.duration)
                         self.fallbacks += int(relax > 1.0 or sync != ruckig.Synchronization.Time)
+                        self._holding = False
                     return float(traj.duration)
-        raise RuntimeError(f"trajectory generation failed from {self.pos} to {target_pos}")
+        # Nothing feasible (should not happen): hold the current set point this tick
+        # rather than stop the cell; counted so it is never hidden.
+        if commit:
+            self.failures += 1
+            self._holding = True
+            self.remaining = 0.0
+        return 0.0
 
     def sample(self, times: Vec, out_pos: Vec, out_vel: Vec, out_acc: Vec) -> None:
         """Fill set points at `times` (s from now, increasing); beyond the end the target is held."""
+        if self._holding:
+            out_pos[:] = self.pos
+            out_vel[:] = 0.0
+            out_acc[:] = 0.0
+            return
         traj = self._traj
         dur = traj.duration
         at = traj.at_time

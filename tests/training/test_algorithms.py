@@ -1,0 +1,61 @@
+"""Every --algo trains and evaluates end to end on the smoke budget, in a subprocess."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ALGOS = ("apo-morl", "scripted", "ppo", "ddpg", "sac", "nsga2", "spea2", "moead", "capql", "gpi-ls")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("algo", ALGOS)
+def test_algo_smoke_budget(algo: str, tmp_path: Path) -> None:
+    if algo in ("capql", "gpi-ls"):
+        pytest.importorskip("morl_baselines", reason="the optional 'peers' extra is not installed")
+    out = tmp_path / algo
+    res = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "apo_morl",
+            "train",
+            "--algo",
+            algo,
+            "--seed",
+            "0",
+            "--budget",
+            "smoke",
+            "--out",
+            str(out),
+            "--no-progress",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=900,
+        check=False,
+    )
+    assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-4000:]
+    result = json.loads((out / "evaluation.json").read_text())
+    m = result["metrics"]
+    assert 0.0 <= m["hypervolume"] <= 1.0
+    assert m["hypervolume_pymoo"] == pytest.approx(m["hypervolume"], abs=1e-9)
+    assert len(result["points"]) == 3
+    if algo != "scripted":
+        assert result["ticks"] > 0
+
+
+def test_unknown_algo_is_refused(tmp_path: Path) -> None:
+    res = subprocess.run(
+        [sys.executable, "-m", "apo_morl", "train", "--algo", "magic", "--out", str(tmp_path)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
+    assert res.returncode != 0
+    assert "unknown algorithm" in res.stdout + res.stderr

@@ -1,0 +1,81 @@
+"""`apo-morl compare` writes raw JSON, tables and plots; the Ray path works on a local instance."""
+
+from __future__ import annotations
+
+import csv
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+
+def _compare(out: Path, *extra: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "apo_morl",
+            "compare",
+            "--algos",
+            "apo-morl,scripted,nsga2",
+            "--seeds",
+            "2",
+            "--budget",
+            "smoke",
+            "--out",
+            str(out),
+            "--no-progress",
+            *extra,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=1800,
+        check=False,
+    )
+
+
+@pytest.mark.slow
+def test_compare_local_pool(tmp_path: Path) -> None:
+    res = _compare(tmp_path)
+    assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-4000:]
+    assert len(list((tmp_path / "raw").glob("*.json"))) == 6
+    md = (tmp_path / "results.md").read_text()
+    assert "| apo-morl |" in md and "Mann-Whitney" in md and "Cohen's d" in md
+    rows = list(csv.DictReader((tmp_path / "results.csv").open()))
+    assert {r["algorithm"] for r in rows} == {"apo-morl", "scripted", "nsga2"}
+    for png in ("hv_boxplot.png", "convergence.png", "front_projections.png", "parallel_coordinates.png"):
+        assert (tmp_path / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # A second call finds every run done and only rebuilds the tables.
+    again = _compare(tmp_path)
+    assert again.returncode == 0
+
+
+@pytest.mark.slow
+def test_compare_on_local_ray(tmp_path: Path) -> None:
+    pytest.importorskip("ray")
+    res = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "apo_morl",
+            "compare",
+            "--algos",
+            "scripted,nsga2",
+            "--seeds",
+            "1",
+            "--budget",
+            "smoke",
+            "--out",
+            str(tmp_path),
+            "--ray",
+            "--no-progress",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=1200,
+        check=False,
+    )
+    assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-4000:]
+    assert (tmp_path / "raw" / "nsga2_seed0.json").exists()
+    assert (tmp_path / "results.md").exists()

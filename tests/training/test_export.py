@@ -1,0 +1,106 @@
+"""ONNX export: torch and ONNX Runtime agree, and the manifest round-trips into the policy store."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from policy_store.manifest import read_manifest, write_manifest
+from sim_client import layout
+from training.export import export_actor, export_run, manifest_layouts, parity, random_observations
+from training.nets import Actor
+
+
+def _fake_run(run_dir: Path, n_snapshots: int = 2) -> None:
+    torch.manual_seed(0)
+    snapshots, rows = {}, []
+    rng = np.random.default_rng(0)
+    for sid in range(n_snapshots):
+        actor = Actor()
+        snapshots[sid * 10] = actor.state_dict()
+        for _ in range(3):
+            w = rng.dirichlet(np.ones(6))
+            rows.append(
+                {
+                    "snapshot": sid * 10,
+                    "weights": w.tolist(),
+                    "mean": rng.uniform(0, 1, 6).tolist(),
+                    "ci95": rng.uniform(0, 0.05, 6).tolist(),
+                    "kpis": {"cycle_time_s": 3.9, "x": None},
+                    "episodes": 2,
+                    "episode": sid * 10,
+                }
+            )
+    torch.save(snapshots, run_dir / "snapshots.pt")
+    summary = {
+        "algorithm": "apo-morl",
+        "config": {"actor_hidden": [256, 256, 256]},
+        "episodes": 20,
+        "ticks": 26000,
+        "wall_s": 100.0,
+        "archive": rows,
+        "cell_config_hash": "abc123",
+        "final_archive_hv": 0.1,
+    }
+    (run_dir / "run.json").write_text(json.dumps(summary))
+
+
+def test_exported_graph_matches_torch_on_random_observations(tmp_path: Path) -> None:
+    torch.manual_seed(3)
+    actor = Actor()
+    path = tmp_path / "p.onnx"
+    export_actor(actor, path)
+    assert parity(actor, path, n=1000) <= 1e-5
+    import onnx
+
+    model = onnx.load(str(path))
+    assert max(o.version for o in model.opset_import if o.domain in ("", "ai.onnx")) >= 17
+    inp, out = model.graph.input[0], model.graph.output[0]
+    assert inp.name == "obs" and out.name == "action"
+    assert inp.type.tensor_type.shape.dim[1].dim_value == layout.OBSERVATION.size
+    assert out.type.tensor_type.shape.dim[1].dim_value == layout.ACTION.size
+
+
+def test_actions_are_bounded_inside_the_graph(tmp_path: Path) -> None:
+    import onnxruntime as ort
+
+    actor = Actor()
+    with torch.no_grad():
+        for p in actor.parameters():
+            p.mul_(50.0)  # saturate the tanh
+    export_actor(actor, tmp_path / "p.onnx")
+    sess = ort.InferenceSession(str(tmp_path / "p.onnx"))
+    out = sess.run(["action"], {"obs": random_observations(200)})[0]
+    assert np.all(np.abs(out) <= 1.0)
+
+
+def test_export_run_writes_a_valid_archive(tmp_path: Path) -> None:
+    run, arch = tmp_path / "run", tmp_path / "archive"
+    run.mkdir()
+    _fake_run(run)
+    manifest = export_run(run, arch)
+    files = {e.file for e in manifest.entries}
+    assert len(manifest.entries) == 6 and len(files) == 2  # entries share a snapshot's file
+    assert manifest.training["parity_max_abs_error"] <= 1e-5
+    again = read_manifest(arch / "manifest.json")
+    assert again == manifest
+    write_manifest(again, tmp_path / "copy.json")
+    assert read_manifest(tmp_path / "copy.json") == manifest
+    from policy_store.store import PolicyStore
+
+    store = PolicyStore(manifest_layouts(), expected_config_hash="abc123")
+    store.load(arch)
+    assert len(store.active.entries) == 6
+
+
+def test_export_refuses_an_empty_archive(tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "run.json").write_text(json.dumps({"archive": [], "config": {}}))
+    torch.save({}, run / "snapshots.pt")
+    with pytest.raises(ValueError, match="empty Pareto archive"):
+        export_run(run, tmp_path / "out")

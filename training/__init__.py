@@ -1,0 +1,1 @@
+"""Offline trainer: APO-MORL on SortingCell-v0, baselines, evaluation and ONNX export."""

@@ -1,0 +1,116 @@
+"""pymoo NSGA-II, SPEA2 and MOEA/D evolving the fixed 10-D action.
+
+Each individual is one setting of the ten set points held for a whole episode,
+scored by one rollout on a training seed. The budget is the same tick budget as
+every other algorithm. For a requested preference w the deployed individual is
+the evolved one with the best w . (its training scores).
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from pymoo.algorithms.moo.moead import MOEAD
+from pymoo.algorithms.moo.nsga2 import NSGA2
+from pymoo.algorithms.moo.spea2 import SPEA2
+from pymoo.core.callback import Callback
+from pymoo.core.problem import ElementwiseProblem
+from pymoo.optimize import minimize
+from pymoo.util.ref_dirs import get_reference_directions
+
+from sim_client.cell import Cell
+from sim_client.layout import ACTION, N_OBJECTIVES
+from training.algorithms import Trained, TrainRequest
+from training.apo_morl import ticks_per_episode
+from training.evaluate import Deployment, hypervolume
+
+EQUAL = np.full(N_OBJECTIVES, 1.0 / N_OBJECTIVES)
+
+
+class FixedAction:
+    def __init__(self, action: NDArray[np.floating]) -> None:
+        self.action = np.clip(np.asarray(action, dtype=np.float32), -1.0, 1.0)
+
+    def act(self, obs: NDArray[np.float32]) -> NDArray[np.float32]:
+        return self.action
+
+
+class CellProblem(ElementwiseProblem):
+    """Minimise 1 - scores of one rollout with the fixed action x."""
+
+    def __init__(self, cell: Cell, seed: int) -> None:
+        super().__init__(n_var=ACTION.size, n_obj=N_OBJECTIVES, xl=-1.0, xu=1.0)
+        self.cell = cell
+        self.seed = seed
+        self.evaluations = 0
+        self.ticks = 0
+
+    def _evaluate(self, x: NDArray[np.float64], out: dict[str, Any], *args: Any, **kwargs: Any) -> None:
+        policy = FixedAction(x)
+        self.cell.reset((self.seed * 7919 + self.evaluations) % 10_000, EQUAL)
+        while True:
+            r = self.cell.step(policy.act(self.cell.observation()))
+            if r.terminated or r.truncated:
+                break
+        self.evaluations += 1
+        self.ticks += self.cell.steps
+        out["F"] = 1.0 - r.scores
+
+
+class _Curve(Callback):
+    def __init__(self, problem: CellProblem) -> None:
+        super().__init__()
+        self.problem = problem
+        self.curve: list[dict[str, float]] = []
+        self.t0 = time.perf_counter()
+
+    def notify(self, algorithm: Any) -> None:
+        f = algorithm.pop.get("F")
+        self.curve.append(
+            {
+                "episode": self.problem.evaluations,
+                "ticks": self.problem.ticks,
+                "wall_s": time.perf_counter() - self.t0,
+                "hv": hypervolume(1.0 - f, mc_samples=0).moocore,
+            }
+        )
+
+
+def train(req: TrainRequest, name: str) -> Trained:
+    cell = Cell(req.cell_config)
+    problem = CellProblem(cell, req.seed)
+    n_evals = max(4, req.ticks // ticks_per_episode(req.cell_config))
+    pop = int(max(N_OBJECTIVES, min(20, n_evals // 5)))  # MOEA/D needs a direction per objective at least
+    if name == "nsga2":
+        algo: Any = NSGA2(pop_size=pop)
+    elif name == "spea2":
+        algo = SPEA2(pop_size=pop)
+    elif name == "moead":
+        ref = get_reference_directions("energy", N_OBJECTIVES, pop, seed=1)
+        algo = MOEAD(ref, n_neighbors=max(2, min(pop - 1, 5)), prob_neighbor_mating=0.7)
+    else:
+        raise ValueError(f"unknown pymoo algorithm {name!r}")
+    curve = _Curve(problem)
+    t0 = time.perf_counter()
+    res = minimize(problem, algo, termination=("n_eval", n_evals), seed=req.seed, callback=curve, verbose=False)
+    wall = time.perf_counter() - t0
+    xs = np.atleast_2d(res.X)
+    scores = 1.0 - np.atleast_2d(res.F)
+    policies = [FixedAction(x) for x in xs]
+    np.savez(req.out_dir / f"{name}_front.npz", x=xs, scores=scores)
+
+    def deploy(w: NDArray[np.float64]) -> Deployment:
+        i = int(np.argmax(scores @ w))
+        return Deployment(policies[i], f"individual{i}")
+
+    return Trained(
+        deploy,
+        problem.ticks,
+        wall,
+        curve.curve,
+        {"evaluations": problem.evaluations, "pop_size": pop},
+        n_policies=len(policies),
+    )

@@ -1,0 +1,88 @@
+"""MORL peers from morl-baselines (optional `peers` extra): CAPQL and GPI-LS, unmodified.
+
+Both run on SortingCell-v0 behind the same action repeat as everyone else. Their
+own weight-selection evaluations (GPI-LS) step an evaluation copy of the cell;
+those ticks are counted and reported separately as `eval_ticks`.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from typing import Any
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+
+from sim_client.env import SortingCellEnv
+from sim_client.layout import N_OBJECTIVES
+from training.algorithms import Trained, TrainRequest
+from training.config import ApoMorlConfig
+from training.evaluate import Deployment
+from training.wrappers import ActionRepeat
+
+
+class PeerPolicy:
+    def __init__(self, agent: Any, w: NDArray[np.float64]) -> None:
+        self.agent = agent
+        self.w = w.astype(np.float32)
+
+    def act(self, obs: NDArray[np.float32]) -> NDArray[np.float32]:
+        return np.asarray(self.agent.eval(obs, self.w), dtype=np.float32).reshape(-1)
+
+
+def train(req: TrainRequest, name: str) -> Trained:
+    os.environ.setdefault("WANDB_MODE", "disabled")
+    torch.set_num_threads(1)
+    try:
+        if name == "capql":
+            from morl_baselines.multi_policy.capql.capql import CAPQL as Peer  # noqa: N811
+        else:
+            from morl_baselines.multi_policy.gpi_pd.gpi_pd_continuous_action import GPIPDContinuousAction as Peer
+    except ImportError as exc:  # pragma: no cover - depends on the optional extra
+        raise RuntimeError(f"{name} needs the optional 'peers' extra: pip install -e '.[peers]' ({exc})") from exc
+    repeat = ApoMorlConfig().action_repeat
+    env = ActionRepeat(SortingCellEnv(req.cell_config, random_weights=True), repeat)
+    eval_env = ActionRepeat(SortingCellEnv(req.cell_config, random_weights=True), repeat)
+    env.reset(seed=req.seed)
+    eval_env.reset(seed=req.seed + 1)
+    steps = max(1, req.ticks // repeat)
+    ref_point = np.zeros(N_OBJECTIVES)
+    t0 = time.perf_counter()
+    if name == "capql":
+        agent = Peer(
+            env,
+            learning_starts=min(1000, max(256, steps // 8)),
+            buffer_size=100_000,
+            log=False,
+            seed=req.seed,
+            device="cpu",
+        )
+        agent.train(total_timesteps=steps, eval_env=eval_env, ref_point=ref_point)
+    else:
+        agent = Peer(
+            env,
+            dyna=False,
+            gradient_updates=1,
+            learning_starts=min(1000, max(256, steps // 8)),
+            buffer_size=100_000,
+            log=False,
+            seed=req.seed,
+            device="cpu",
+        )
+        agent.train(
+            total_timesteps=steps,
+            eval_env=eval_env,
+            ref_point=ref_point,
+            weight_selection_algo="gpi-ls",
+            timesteps_per_iter=max(1, steps // 4),
+            num_eval_episodes_for_front=1,
+            checkpoints=False,
+        )
+    wall = time.perf_counter() - t0
+
+    def deploy(w: NDArray[np.float64]) -> Deployment:
+        return Deployment(PeerPolicy(agent, w), name)
+
+    return Trained(deploy, steps * repeat, wall, [], {"decisions": steps, "eval_ticks": eval_env.ticks}, n_policies=1)

@@ -1,0 +1,138 @@
+"""`apo-morl train | export | compare`. Heavy imports (torch, SB3, pymoo) happen inside the commands."""
+
+from __future__ import annotations
+
+import json
+import logging
+import shlex
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Console
+
+console = Console()
+if not console.is_terminal:
+    console = Console(width=160)
+
+ALGO_NAMES = ("apo-morl", "scripted", "ppo", "ddpg", "sac", "nsga2", "spea2", "moead", "capql", "gpi-ls")
+
+
+def _need_train_extra() -> None:
+    try:
+        import torch  # noqa: F401
+    except ImportError as exc:
+        console.print(
+            "[red]the trainer needs the 'train' extra: pip install torch==2.13.0 && pip install -e '.[train]'"
+        )
+        raise typer.Exit(2) from exc
+
+
+def train(
+    algo: Annotated[str, typer.Option(help=f"Algorithm: {', '.join(ALGO_NAMES)}.")] = "apo-morl",
+    seed: Annotated[int, typer.Option(help="Seed of everything random in the run.")] = 0,
+    out: Annotated[Path, typer.Option(help="Run directory (checkpoints, logs, results).")] = Path("runs/apo-morl"),
+    episodes: Annotated[int | None, typer.Option(min=1, help="APO-MORL: training episodes (default 200).")] = None,
+    budget: Annotated[
+        str | None,
+        typer.Option(
+            help="Tick budget: smoke, small or full (default for baselines: "
+            "small; APO-MORL trains by episodes unless given)."
+        ),
+    ] = None,
+    evaluate: Annotated[bool, typer.Option(help="Run the shared evaluation protocol afterwards.")] = True,
+    progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
+) -> None:
+    """Train one algorithm; APO-MORL resumes from RUN_DIR/checkpoint.pt when it exists."""
+    _need_train_extra()
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    from training.algorithms import ALGORITHMS, TrainRequest
+    from training.evaluate import evaluate_front, front_metrics
+    from training.runs import MC_SAMPLES, PROTOCOLS, budget_ticks, cell_config_for
+
+    if algo not in ALGORITHMS:
+        raise typer.BadParameter(
+            f"unknown algorithm {algo!r}; choose one of {', '.join(ALGO_NAMES)}", param_hint="--algo"
+        )
+    out.mkdir(parents=True, exist_ok=True)
+    cell = cell_config_for(budget or "small")
+    if algo == "apo-morl" and budget is None:
+        req = TrainRequest(algo, seed, 0, out, progress, cell, episodes=episodes or 200)
+    else:
+        req = TrainRequest(algo, seed, budget_ticks(budget or "small"), out, progress, cell)
+    trained = ALGORITHMS[algo](req)
+    console.print(
+        f"{algo} seed {seed}: trained on {trained.ticks} ticks in {trained.wall_s / 60:.1f} min; "
+        f"{trained.n_policies} deployable policies"
+    )
+    if not evaluate:
+        return
+    protocol = PROTOCOLS[budget or "small"]
+    front = evaluate_front(trained.deploy, protocol, cell)
+    metrics = front_metrics(front, MC_SAMPLES)
+    result = {
+        "algorithm": algo,
+        "seed": seed,
+        "ticks": trained.ticks,
+        "wall_s": trained.wall_s,
+        "metrics": metrics,
+        "points": front.points.tolist(),
+        "preferences": front.preferences.tolist(),
+    }
+    (out / "evaluation.json").write_text(json.dumps(result, indent=2))
+    console.print(
+        f"held-out evaluation ({protocol.n_preferences} preferences x {protocol.episodes} episodes): "
+        f"HV {metrics['hypervolume']:.4f} (pymoo {metrics['hypervolume_pymoo']:.4f}, Monte Carlo "
+        f"{metrics['hypervolume_mc']:.4f}), EUM {metrics['eum']:.4f}, cardinality {metrics['cardinality']}"
+    )
+
+
+def export(
+    run_dir: Annotated[Path, typer.Argument(help="An APO-MORL run directory (run.json, snapshots.pt).")],
+    out: Annotated[Path, typer.Option(help="Archive directory to write (manifest.json + ONNX files).")],
+) -> None:
+    """Export a run's Pareto archive as ONNX policies with a manifest."""
+    _need_train_extra()
+    from training.export import export_run
+
+    if not (run_dir / "run.json").exists():
+        raise typer.BadParameter(
+            f"{run_dir} has no run.json: train it first with `apo-morl train`", param_hint="RUN_DIR"
+        )
+    manifest = export_run(run_dir, out)
+    files = {e.file for e in manifest.entries}
+    size = sum((out / f).stat().st_size for f in files) / 1e6
+    console.print(
+        f"wrote {out}/manifest.json: {len(manifest.entries)} entries in {len(files)} ONNX files "
+        f"({size:.1f} MB); torch/ORT parity {manifest.training['parity_max_abs_error']:.1e}"
+    )
+
+
+def compare(
+    algos: Annotated[str, typer.Option(help="Comma-separated algorithms, or 'all'.")] = "all",
+    seeds: Annotated[int, typer.Option(min=1, help="Seeds 0 .. K-1 for every algorithm.")] = 5,
+    budget: Annotated[str, typer.Option(help="smoke, small or full.")] = "small",
+    out: Annotated[Path, typer.Option(help="Results directory.")] = Path("results"),
+    workers: Annotated[int, typer.Option(min=1, help="Local worker processes.")] = 2,
+    ray_address: Annotated[str | None, typer.Option(help="Run on this Ray cluster (e.g. ray://head:10001).")] = None,
+    ray: Annotated[bool, typer.Option("--ray", help="Run on a local Ray instance.")] = False,
+    progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
+) -> None:
+    """Every algorithm x seed on one budget: raw JSON, Markdown/CSV tables and PNG plots."""
+    _need_train_extra()
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    from training.algorithms import ALGORITHMS
+    from training.compare import compare as run_compare
+
+    names = list(ALGO_NAMES) if algos == "all" else [a.strip() for a in algos.split(",") if a.strip()]
+    unknown = [a for a in names if a not in ALGORITHMS]
+    if unknown:
+        raise typer.BadParameter(
+            f"unknown algorithms {unknown}; choose from {', '.join(ALGO_NAMES)}", param_hint="--algos"
+        )
+    command = "apo-morl " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    summary = run_compare(names, list(range(seeds)), budget, out, workers, ray_address, ray, command, progress)
+    for algo, row in sorted(summary["algorithms"].items(), key=lambda kv: -kv[1]["hv_mean"]):
+        console.print(f"{algo:10s} HV {row['hv_mean']:.4f} ± {row['hv_std']:.4f}  EUM {row['eum_mean']:.4f}")
+    console.print(f"tables and plots in {out}/ (results.md, results.csv, *.png)")

@@ -1,0 +1,323 @@
+"""`apo-morl compare`: every algorithm x seed, statistics, tables and plots.
+
+Runs are independent; they go to a local process pool, or to Ray tasks when a
+Ray address is given. Finished runs (raw JSON present) are not redone, so an
+interrupted comparison resumes where it stopped.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import math
+import multiprocessing as mp
+import os
+import platform
+import time
+from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy import stats
+
+from sim_client.layout import OBJECTIVES
+from training.runs import run_one
+
+log = logging.getLogger(__name__)
+REFERENCE = "apo-morl"
+
+
+def _task(algorithm: str, seed: int, budget: str, out_dir: str) -> str:
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    run_one(algorithm, seed, budget, Path(out_dir))
+    return f"{algorithm}/{seed}"
+
+
+def raw_path(out_dir: Path, algorithm: str, seed: int) -> Path:
+    return out_dir / "raw" / f"{algorithm}_seed{seed}.json"
+
+
+def run_all(
+    algorithms: Sequence[str],
+    seeds: Sequence[int],
+    budget: str,
+    out_dir: Path,
+    workers: int = 2,
+    ray_address: str | None = None,
+    use_ray: bool = False,
+    progress: bool = True,
+) -> None:
+    """Run every missing (algorithm, seed) pair."""
+    todo = [(a, s) for s in seeds for a in algorithms if not raw_path(out_dir, a, s).exists()]
+    if not todo:
+        return
+    from tqdm import tqdm
+
+    bar = tqdm(total=len(todo), desc=f"compare ({budget})", unit="run", disable=not progress)
+    if ray_address is not None or use_ray:
+        import ray
+
+        ray.init(address=ray_address, ignore_reinit_error=True, include_dashboard=False, log_to_driver=False)
+        remote = ray.remote(num_cpus=1)(_task)
+        pending = [remote.remote(a, s, budget, str(out_dir)) for a, s in todo]
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1)
+            for ref in done:
+                bar.set_postfix_str(ray.get(ref))
+                bar.update(1)
+        ray.shutdown()
+    else:
+        ctx = mp.get_context("spawn")
+        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+            futures = [pool.submit(_task, a, s, budget, str(out_dir)) for a, s in todo]
+            for fut in as_completed(futures):
+                bar.set_postfix_str(fut.result())
+                bar.update(1)
+    bar.close()
+
+
+def load_results(out_dir: Path) -> list[dict[str, Any]]:
+    return [json.loads(p.read_text()) for p in sorted((out_dir / "raw").glob("*.json"))]
+
+
+def cohens_d(a: np.ndarray, b: np.ndarray) -> float:
+    """Standardised mean difference (a - b) with the pooled standard deviation."""
+    na, nb = len(a), len(b)
+    if na < 2 or nb < 2:
+        return math.nan
+    pooled = math.sqrt(((na - 1) * a.var(ddof=1) + (nb - 1) * b.var(ddof=1)) / (na + nb - 2))
+    if pooled == 0:
+        return math.inf if a.mean() != b.mean() else 0.0
+    return float((a.mean() - b.mean()) / pooled)
+
+
+def bootstrap_ci(a: np.ndarray, b: np.ndarray, reps: int = 10_000, seed: int = 0) -> tuple[float, float]:
+    """Percentile 95 % CI of Cohen's d, resampling each group's seeds with replacement."""
+    rng = np.random.default_rng(seed)
+    ds = []
+    for _ in range(reps):
+        d = cohens_d(rng.choice(a, len(a)), rng.choice(b, len(b)))
+        if math.isfinite(d):
+            ds.append(d)
+    if not ds:
+        return math.nan, math.nan
+    return float(np.percentile(ds, 2.5)), float(np.percentile(ds, 97.5))
+
+
+def summarise(results: list[dict[str, Any]], reference: str = REFERENCE) -> dict[str, Any]:
+    """Per-algorithm HV statistics and the tests against the reference algorithm."""
+    by_algo: dict[str, list[dict[str, Any]]] = {}
+    for r in results:
+        by_algo.setdefault(r["algorithm"], []).append(r)
+    rows: dict[str, dict[str, Any]] = {}
+    for algo, runs in sorted(by_algo.items()):
+        hv = np.array([r["metrics"]["hypervolume"] for r in runs])
+        eum = np.array([r["metrics"]["eum"] for r in runs])
+        conv90 = [r["convergence"]["to_90"]["episodes"] for r in runs if r["convergence"].get("available")]
+        conv95 = [r["convergence"]["to_95"] for r in runs if r["convergence"].get("available")]
+        per_obj = np.array([np.mean(r["front"]["points"], axis=0) for r in runs])
+        rows[algo] = {
+            "runs": len(runs),
+            "seeds": sorted(r["seed"] for r in runs),
+            "hv_mean": float(hv.mean()),
+            "hv_std": float(hv.std(ddof=1)) if len(hv) > 1 else 0.0,
+            "hv_min": float(hv.min()),
+            "hv_max": float(hv.max()),
+            "hv_cv": float(hv.std(ddof=1) / hv.mean()) if len(hv) > 1 and hv.mean() > 0 else 0.0,
+            "hv": hv.tolist(),
+            "eum_mean": float(eum.mean()),
+            "cardinality_mean": float(np.mean([r["metrics"]["cardinality"] for r in runs])),
+            "hv_max_rel_disagreement": float(max(r["metrics"]["hv_max_rel_disagreement"] for r in runs)),
+            "ticks_used_mean": float(np.mean([r["ticks_used"] for r in runs])),
+            "train_wall_s_mean": float(np.mean([r["train_wall_s"] for r in runs])),
+            "episodes_to_90_mean": float(np.mean(conv90)) if conv90 else None,
+            "ticks_to_95_mean": float(np.mean([c["ticks"] for c in conv95])) if conv95 else None,
+            "wall_to_95_mean": float(np.mean([c["wall_s"] for c in conv95])) if conv95 else None,
+            "episodes_to_95_mean": float(np.mean([c["episodes"] for c in conv95])) if conv95 else None,
+            "objectives_mean": dict(zip(OBJECTIVES, per_obj.mean(axis=0).tolist(), strict=True)),
+            "objectives_std": dict(
+                zip(
+                    OBJECTIVES, (per_obj.std(axis=0, ddof=1) if len(per_obj) > 1 else np.zeros(6)).tolist(), strict=True
+                )
+            ),
+        }
+    tests: dict[str, dict[str, Any]] = {}
+    if reference in rows:
+        ref = np.array(rows[reference]["hv"])
+        others = [a for a in rows if a != reference]
+        for algo in others:
+            other = np.array(rows[algo]["hv"])
+            if len(ref) >= 1 and len(other) >= 1 and not (np.all(ref == ref[0]) and np.all(other == ref[0])):
+                p = float(stats.mannwhitneyu(ref, other, alternative="two-sided").pvalue)
+            else:
+                p = 1.0
+            lo, hi = bootstrap_ci(ref, other)
+            base = float(other.mean())
+            tests[algo] = {
+                "improvement_pct": 100.0 * (float(ref.mean()) - base) / base if base > 0 else math.inf,
+                "mannwhitney_p": p,
+                "mannwhitney_p_bonferroni": min(1.0, p * len(others)),
+                "cohens_d": cohens_d(ref, other),
+                "cohens_d_ci95": [lo, hi],
+                "apo_morl_wins": bool(ref.mean() > other.mean()),
+            }
+    return {"algorithms": rows, "vs_reference": tests, "reference": reference}
+
+
+def _fmt(v: Any, digits: int = 4) -> str:
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "n/a" if v is None else ("inf" if v > 0 else "-inf") if isinstance(v, float) and math.isinf(v) else "nan"
+    if isinstance(v, float):
+        return f"{v:.{digits}f}"
+    return str(v)
+
+
+def write_tables(summary: dict[str, Any], out_dir: Path, header: dict[str, Any]) -> None:
+    rows, tests = summary["algorithms"], summary["vs_reference"]
+    order = sorted(rows, key=lambda a: -rows[a]["hv_mean"])
+    md = [
+        f"# Comparison: budget `{header['budget']}`, {header['n_seeds']} seeds",
+        "",
+        f"Command: `{header['command']}`  ",
+        f"Machine: {header['machine']}  ",
+        f"Generated: {header['generated']}  ",
+        f"Wall time: {header['wall_s'] / 60:.1f} min",
+        "",
+        "## Hypervolume (normalised objective space, origin reference; higher is better)",
+        "",
+        "| algorithm | HV mean | std | min | max | CV | EUM | cardinality | vs APO-MORL: improvement % | "
+        "Mann-Whitney p (Bonferroni) | Cohen's d [95 % CI] | APO-MORL better? |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for a in order:
+        r = rows[a]
+        t = tests.get(a)
+        cmp = (
+            ("(reference)", "", "", "")
+            if t is None
+            else (
+                _fmt(t["improvement_pct"], 1),
+                f"{_fmt(t['mannwhitney_p'], 3)} ({_fmt(t['mannwhitney_p_bonferroni'], 3)})",
+                f"{_fmt(t['cohens_d'], 2)} [{_fmt(t['cohens_d_ci95'][0], 2)}, {_fmt(t['cohens_d_ci95'][1], 2)}]",
+                "yes" if t["apo_morl_wins"] else "**no**",
+            )
+        )
+        md.append(
+            f"| {a} | {_fmt(r['hv_mean'])} | {_fmt(r['hv_std'])} | {_fmt(r['hv_min'])} | {_fmt(r['hv_max'])} | "
+            f"{_fmt(r['hv_cv'], 3)} | {_fmt(r['eum_mean'])} | {_fmt(r['cardinality_mean'], 1)} | "
+            f"{cmp[0]} | {cmp[1]} | {cmp[2]} | {cmp[3]} |"
+        )
+    md += [
+        "",
+        "Improvement % is (HV_APO-MORL - HV_other) / HV_other. The three hypervolume computations "
+        f"(moocore exact, pymoo, Monte Carlo) disagree by at most "
+        f"{100 * max(r['hv_max_rel_disagreement'] for r in rows.values()):.3f} % over all runs.",
+        "",
+        "## Per-objective scores (mean over preference points and seeds, ± std over seeds)",
+        "",
+        "| algorithm | " + " | ".join(OBJECTIVES) + " |",
+        "|---|" + "---|" * len(OBJECTIVES),
+    ]
+    for a in order:
+        r = rows[a]
+        md.append(
+            f"| {a} | "
+            + " | ".join(f"{r['objectives_mean'][o]:.3f} ± {r['objectives_std'][o]:.3f}" for o in OBJECTIVES)
+            + " |"
+        )
+    md += [
+        "",
+        "## Convergence and cost",
+        "",
+        "| algorithm | ticks used | train wall s | episodes to 90 % HV | episodes to 95 % HV | ticks to 95 % | "
+        "wall s to 95 % |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for a in order:
+        r = rows[a]
+        md.append(
+            f"| {a} | {r['ticks_used_mean']:.0f} | {r['train_wall_s_mean']:.0f} | "
+            f"{_fmt(r['episodes_to_90_mean'], 1)} | {_fmt(r['episodes_to_95_mean'], 1)} | "
+            f"{_fmt(r['ticks_to_95_mean'], 0)} | {_fmt(r['wall_to_95_mean'], 0)} |"
+        )
+    (out_dir / "results.md").write_text("\n".join(md) + "\n")
+    with (out_dir / "results.csv").open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(
+            [
+                "algorithm",
+                "runs",
+                "hv_mean",
+                "hv_std",
+                "hv_min",
+                "hv_max",
+                "hv_cv",
+                "eum_mean",
+                "cardinality_mean",
+                "improvement_pct",
+                "mannwhitney_p",
+                "mannwhitney_p_bonferroni",
+                "cohens_d",
+                "cohens_d_lo",
+                "cohens_d_hi",
+                *[f"obj_{o}" for o in OBJECTIVES],
+            ]
+        )
+        for a in order:
+            r, t = rows[a], tests.get(a, {})
+            w.writerow(
+                [
+                    a,
+                    r["runs"],
+                    r["hv_mean"],
+                    r["hv_std"],
+                    r["hv_min"],
+                    r["hv_max"],
+                    r["hv_cv"],
+                    r["eum_mean"],
+                    r["cardinality_mean"],
+                    t.get("improvement_pct", ""),
+                    t.get("mannwhitney_p", ""),
+                    t.get("mannwhitney_p_bonferroni", ""),
+                    t.get("cohens_d", ""),
+                    *(t.get("cohens_d_ci95", ["", ""])),
+                    *[r["objectives_mean"][o] for o in OBJECTIVES],
+                ]
+            )
+
+
+def compare(
+    algorithms: Sequence[str],
+    seeds: Sequence[int],
+    budget: str,
+    out_dir: Path,
+    workers: int = 2,
+    ray_address: str | None = None,
+    use_ray: bool = False,
+    command: str = "",
+    progress: bool = True,
+) -> dict[str, Any]:
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    run_all(algorithms, seeds, budget, out_dir, workers, ray_address, use_ray, progress)
+    results = [r for r in load_results(out_dir) if r["algorithm"] in algorithms and r["seed"] in seeds]
+    summary = summarise(results)
+    header = {
+        "budget": budget,
+        "n_seeds": len(seeds),
+        "command": command,
+        "machine": f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}",
+        "generated": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+        "wall_s": time.perf_counter() - t0,
+    }
+    summary["header"] = header
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
+    write_tables(summary, out_dir, header)
+    from training.plots import write_plots
+
+    write_plots(results, out_dir)
+    return summary

@@ -1,0 +1,81 @@
+"""APO-MORL configuration: one dataclass, a docstring under every field."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from typing import Any, Literal
+
+from training.preferences import A2Rule
+
+Budget = Literal["smoke", "small", "full"]
+
+#: Environment-step budgets (20 Hz control ticks) shared by every algorithm.
+BUDGET_TICKS: dict[str, int] = {"smoke": 3_000, "small": 60_000, "full": 260_000}
+
+
+@dataclass
+class ApoMorlConfig:
+    """Hyperparameters of APO-MORL (sources and choices in docs/training.md)."""
+
+    episodes: int = 200
+    """training episodes (the article's 200); a tick budget, when given, stops earlier."""
+    max_ticks: int | None = None
+    """optional cap on 20 Hz environment ticks (the comparison budget)."""
+    action_repeat: int = 5
+    """control ticks per learner decision (4 Hz decisions over the 20 Hz cell)."""
+    gamma: float = 0.99
+    """discount per decision."""
+    tau: float = 0.005
+    """soft target update rate."""
+    lr: float = 3e-4
+    """Adam learning rate for actor and critics."""
+    batch_size: int = 64
+    """minibatch size (the article's 64; it also gives 256)."""
+    buffer_size: int = 100_000
+    """prioritised replay capacity (transitions)."""
+    per_alpha: float = 0.6
+    """priority exponent."""
+    per_beta0: float = 0.4
+    """initial importance-sampling exponent, annealed to 1."""
+    actor_hidden: tuple[int, ...] = (256, 256, 256)
+    """actor layers (the article's 3 x 256)."""
+    critic_trunk: tuple[int, ...] = (128, 128)
+    """shared trunk of the six objective heads."""
+    twin_critics: bool = True
+    """clipped double Q against overestimation."""
+    policy_delay: int = 2
+    """critic updates per actor update (TD3)."""
+    target_noise: float = 0.2
+    """target policy smoothing noise."""
+    target_noise_clip: float = 0.5
+    updates_per_decision: int = 1
+    """gradient steps per learner decision."""
+    learning_starts: int = 1_000
+    """decisions of uniform random actions before learning starts."""
+    noise_start: float = 0.2
+    """Gaussian exploration noise (action units) at the start (the article's epsilon 0.2)."""
+    noise_end: float = 0.01
+    """exploration noise at the end of the schedule."""
+    noise_decay_fraction: float = 0.75
+    """fraction of the run over which the noise decays linearly (150 of 200 episodes)."""
+    p_adaptive: float = 0.5
+    """probability an episode uses the A2-adapted weights rather than a uniform draw."""
+    a2: A2Rule = field(default_factory=A2Rule)
+    """the preference adaptation rule."""
+    archive_capacity: int = 100
+    """Pareto archive size."""
+    archive_every: int = 20
+    """episodes between archive evaluations (and checkpoints)."""
+    archive_preferences: int = 6
+    """preference vectors evaluated per archive round (rotated through a fixed set)."""
+    archive_episodes: int = 2
+    """held-out episodes per archive candidate."""
+    checkpoint_every: int = 20
+    """episodes between checkpoints."""
+    seed: int = 0
+    """seed of everything random in the run."""
+    torch_threads: int = 1
+    """intra-op threads for torch (runs go in parallel processes)."""
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)

@@ -1,0 +1,228 @@
+"""The evaluation protocol every algorithm shares, and the front metrics.
+
+- Held-out seeds (never used in training) and a fixed set of preference vectors
+  spread over the 6-simplex (pymoo's Riesz s-energy directions).
+- For every preference vector, each algorithm names the policy it would deploy
+  for it; that policy runs the same number of episodes on the same seeds, with
+  the vector in its observation, at 20 Hz exactly as the service runs it.
+- Hypervolume of the non-dominated evaluated points in the normalised objective
+  space (every score in [0, 1], reference point at the origin): exact with
+  moocore, cross-checked with pymoo and a Monte Carlo estimate. Also expected
+  utility (EUM) over the preference set and the cardinality.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any, NamedTuple, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy import stats
+
+from sim_client.cell import Cell
+from sim_client.config import CellConfig
+from training.pareto import non_dominated
+
+#: Held-out evaluation seeds (training uses seeds below 10 000; the archive's
+#: own evaluation uses 20 000+).
+EVAL_SEEDS = tuple(range(10_000, 10_100))
+ARCHIVE_SEEDS = tuple(range(20_000, 20_100))
+
+
+class Policy(Protocol):
+    """The contract shared by torch policies, ONNX policies and the baselines."""
+
+    def act(self, obs: NDArray[np.float32]) -> NDArray[np.float32]: ...
+
+
+@dataclass(frozen=True)
+class EvalProtocol:
+    """How many preference points and episodes, and which seeds."""
+
+    n_preferences: int = 15
+    episodes: int = 2
+    seeds: tuple[int, ...] = EVAL_SEEDS
+
+    def preferences(self) -> NDArray[np.float64]:
+        return preference_set(self.n_preferences)
+
+    def episode_seeds(self) -> tuple[int, ...]:
+        return self.seeds[: self.episodes]
+
+
+def preference_set(n: int, seed: int = 1) -> NDArray[np.float64]:
+    """n preference vectors spread over the 6-simplex (Riesz s-energy), fixed by `seed`."""
+    from pymoo.util.ref_dirs import get_reference_directions
+
+    # The energy method needs at least as many points as objectives.
+    dirs = get_reference_directions("energy", 6, max(n, 6), seed=seed)[:n]
+    dirs = np.clip(dirs, 0.0, None)
+    return np.asarray(dirs / dirs.sum(axis=1, keepdims=True))
+
+
+class Estimate(NamedTuple):
+    """Mean objective vector over episodes and its 95 % CI half-width."""
+
+    mean: NDArray[np.float64]
+    ci95: NDArray[np.float64]
+    episodes: int
+    kpis: dict[str, float | None]
+    scores: NDArray[np.float64]  # (episodes, 6)
+
+
+def ci95_halfwidth(samples: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Student-t 95 % half-width per column (0 for a single sample)."""
+    n = len(samples)
+    if n < 2:
+        return np.zeros(samples.shape[1])
+    t = stats.t.ppf(0.975, n - 1)
+    return np.asarray(t * samples.std(axis=0, ddof=1) / math.sqrt(n))
+
+
+KPI_KEYS = (
+    "placements_per_hour",
+    "cycle_time_s",
+    "energy_per_placement_j",
+    "placement_error_mm",
+    "wear_per_placement",
+    "min_separation_m",
+    "collisions",
+    "success_rate",
+)
+
+
+def evaluate(policy: Policy, weights: NDArray[np.float64], seeds: Sequence[int], cell: Cell) -> Estimate:
+    """Run `policy` with `weights` in its observation on each seed."""
+    rows, kpis = [], []
+    for seed in seeds:
+        cell.reset(seed, weights)
+        obs = cell.observation()
+        while True:
+            result = cell.step(policy.act(obs))
+            obs = cell.observation()
+            if result.terminated or result.truncated:
+                break
+        rows.append(result.scores)
+        kpis.append(cell.kpi.summary())
+    scores = np.array(rows)
+    mean_kpis: dict[str, float | None] = {}
+    for key in KPI_KEYS:
+        vals = [k[key] for k in kpis if k.get(key) is not None]
+        mean_kpis[key] = float(np.mean(vals)) if vals else None
+    return Estimate(scores.mean(axis=0), ci95_halfwidth(scores), len(seeds), mean_kpis, scores)
+
+
+class Deployment(NamedTuple):
+    """What an algorithm runs for a requested preference vector."""
+
+    policy: Policy
+    label: str
+    obs_weights: NDArray[np.float64] | None = None  # weights written into the observation (default: requested)
+
+
+class FrontResult(NamedTuple):
+    """The deployed policy's objectives at each preference point."""
+
+    preferences: NDArray[np.float64]  # (P, 6)
+    points: NDArray[np.float64]  # (P, 6) mean scores
+    ci95: NDArray[np.float64]
+    kpis: list[dict[str, float | None]]
+    labels: list[str]  # which policy served each point
+
+
+def evaluate_front(
+    choose: Callable[[NDArray[np.float64]], Deployment],
+    protocol: EvalProtocol,
+    config: CellConfig | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> FrontResult:
+    """Evaluate, at every preference vector, the policy `choose(w)` deploys for it."""
+    cell = Cell(config)
+    prefs = protocol.preferences()
+    points, cis, kpis, labels = [], [], [], []
+    for i, w in enumerate(prefs):
+        policy, label, obs_w = choose(w)
+        est = evaluate(policy, w if obs_w is None else obs_w, protocol.episode_seeds(), cell)
+        points.append(est.mean)
+        cis.append(est.ci95)
+        kpis.append(est.kpis)
+        labels.append(label)
+        if progress is not None:
+            progress(i + 1, len(prefs))
+    return FrontResult(prefs, np.array(points), np.array(cis), kpis, labels)
+
+
+class HypervolumeReport(NamedTuple):
+    moocore: float
+    pymoo: float
+    monte_carlo: float
+    mc_samples: int
+    max_rel_disagreement: float
+
+
+def hypervolume(points: NDArray[np.float64], mc_samples: int = 1_000_000, seed: int = 0) -> HypervolumeReport:
+    """Hypervolume of maximised scores in [0, 1]^6 with the origin as reference, three ways."""
+    import moocore
+    from pymoo.indicators.hv import HV
+
+    pts = np.asarray(points, dtype=np.float64)
+    pts = pts[non_dominated(pts)] if len(pts) else pts
+    if len(pts) == 0:
+        return HypervolumeReport(0.0, 0.0, 0.0, mc_samples, 0.0)
+    # Both libraries minimise: f = 1 - score, reference (1, ..., 1).
+    f = 1.0 - pts
+    ref = np.ones(pts.shape[1])
+    hv_moocore = float(moocore.hypervolume(f, ref=ref))
+    hv_pymoo = float(HV(ref_point=ref)(f))
+    hv_mc = monte_carlo_hypervolume(pts, mc_samples, seed)
+    values = np.array([hv_moocore, hv_pymoo] + ([hv_mc] if mc_samples > 0 else []))
+    scale = max(hv_moocore, 1e-12)
+    return HypervolumeReport(
+        hv_moocore, hv_pymoo, hv_mc, mc_samples, float(np.max(np.abs(values - hv_moocore)) / scale)
+    )
+
+
+def monte_carlo_hypervolume(points: NDArray[np.float64], samples: int, seed: int = 0, chunk: int = 200_000) -> float:
+    """Fraction of uniform samples in [0, 1]^m dominated by at least one point (nan for 0 samples)."""
+    if samples <= 0:
+        return math.nan
+    rng = np.random.default_rng(seed)
+    m = points.shape[1]
+    hit = 0
+    done = 0
+    while done < samples:
+        n = min(chunk, samples - done)
+        u = rng.random((n, m))
+        dominated = np.zeros(n, dtype=bool)
+        for p in points:
+            dominated |= np.all(u <= p, axis=1)
+        hit += int(dominated.sum())
+        done += n
+    return hit / samples
+
+
+def expected_utility(points: NDArray[np.float64], preferences: NDArray[np.float64]) -> float:
+    """EUM: mean over the preference set of the best linear utility any point offers."""
+    if len(points) == 0:
+        return 0.0
+    return float(np.mean(np.max(preferences @ points.T, axis=1)))
+
+
+def front_metrics(front: FrontResult, mc_samples: int = 1_000_000) -> dict[str, Any]:
+    """HV (three ways), EUM, the utility actually delivered at each point, cardinality."""
+    hv = hypervolume(front.points, mc_samples)
+    nd = non_dominated(front.points)
+    delivered = float(np.mean(np.sum(front.preferences * front.points, axis=1)))
+    return {
+        "hypervolume": hv.moocore,
+        "hypervolume_pymoo": hv.pymoo,
+        "hypervolume_mc": hv.monte_carlo,
+        "hv_mc_samples": hv.mc_samples,
+        "hv_max_rel_disagreement": hv.max_rel_disagreement,
+        "eum": expected_utility(front.points, front.preferences),
+        "delivered_utility": delivered,
+        "cardinality": len({tuple(np.round(p, 6)) for p in front.points[nd]}),
+    }
