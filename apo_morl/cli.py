@@ -10,6 +10,7 @@ from __future__ import annotations
 import typer
 
 from policy_store import cli as store_cli
+from service import cli as service_cli
 from sim_client.cli import app as sim_app
 from training import cli as training_cli
 
@@ -23,6 +24,7 @@ app.add_typer(sim_app, name="sim", help="Run, benchmark and render the simulated
 app.command("train")(training_cli.train)
 app.command("export")(training_cli.export)
 app.command("compare")(training_cli.compare)
+app.command("serve")(service_cli.serve)
 
 bench_app = typer.Typer(no_args_is_help=True, help="Benchmarks that print numbers.")
 bench_app.command("store")(store_cli.store)

@@ -48,8 +48,8 @@ class CellConfig:
     """control period, s (20 Hz)."""
     sim_dt: float = 0.002
     """physics step, s; must divide ctrl_dt."""
-    time_cap: float = 180.0
-    """episode time cap, s."""
+    time_cap: float = 120.0
+    """episode time cap, s (12 parts arrive in about 60 s)."""
     arrival_rate: float = 0.2
     """Poisson arrival rate of parts on the belt, 1/s."""
     min_spacing: float = 0.2

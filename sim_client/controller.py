@@ -304,7 +304,7 @@ class PickPlaceController:
         err = q - (sensed.q_setpoint + sensed.qd_setpoint * self.ctrl_dt)
         # Proportional far from the target, square-root braking curve near it, so the
         # commanded speed can always be shed within half the acceleration limit.
-        brake = np.sqrt(0.5 * ACCEL_LIMIT * s * s * np.abs(err))
+        brake = np.sqrt(0.5 * ACCEL_LIMIT * s * np.abs(err))
         pull = np.sign(err) * np.minimum(TRACK_GAIN * np.abs(err), brake)
         qd = qd_belt + np.clip(pull, -0.8 * vmax, 0.8 * vmax)
         return q, qd
@@ -374,9 +374,9 @@ class PickPlaceController:
                 job.aligned = (job.aligned and off < 0.006) or off < 0.004
                 if job.z_dur <= 0.0:
                     job.z_from = self.hover_z(job.dims[2], cfg.clearance)
-                    # Peak acceleration of the profile, 5.77 dz / T^2, kept to DESCEND_ACCEL s^2.
+                    # Peak acceleration of the profile, 5.77 dz / T^2, kept to DESCEND_ACCEL s.
                     sc = float(np.clip(np.mean(cfg.speed[:3]), 0.1, 1.0))
-                    job.z_dur = max(0.15, math.sqrt(5.77 * abs(job.z_from - gz) / (DESCEND_ACCEL * sc * sc)))
+                    job.z_dur = max(0.15, math.sqrt(5.77 * abs(job.z_from - gz) / (DESCEND_ACCEL * sc)))
                 if self.phase == "descend":
                     if job.aligned:
                         job.z_progress = min(job.z_dur, job.z_progress + self.ctrl_dt)

@@ -17,9 +17,10 @@ from numpy.typing import NDArray
 
 from sim_client import specs
 
-#: Joint acceleration and jerk limits at full speed. Slower speed settings scale
-#: velocity by s, acceleration by s^2 and jerk by s^3, which is a pure time
-#: scaling of the same path (what a UR speed slider does).
+#: Joint acceleration and jerk limits at full speed. A speed setting s (the
+#: policy's fraction of 180 deg/s) scales the velocity, acceleration and jerk
+#: limits alike, so a slow setting is gentler without being a pure time
+#: scaling (which would make s = 0.1 ten times slower on every move).
 ACCEL_LIMIT: Final = np.array([8.0, 8.0, 8.0, 12.0, 12.0, 12.0])
 JERK_LIMIT: Final = np.array([400.0, 400.0, 400.0, 800.0, 800.0, 800.0])
 MIN_TIME_SCALE: Final = 0.1
@@ -77,9 +78,9 @@ class JointInterpolator:
 
     def _calculate(self, target_pos: Vec, target_vel: Vec, speed: Vec, traj: ruckig.Trajectory, commit: bool) -> float:
         s = np.clip(speed, 0.01, 1.0)
-        # Time scaling (a ~ s^2, j ~ s^3) holds over the policy's range (s >= 0.1);
-        # below it only the velocity shrinks (a safety filter's reduced speed), which
-        # keeps Ruckig's durations within its numerical range.
+        # Acceleration and jerk follow s over the policy's range (s >= 0.1); below it
+        # only the velocity shrinks (a safety filter's reduced speed), which keeps
+        # Ruckig's durations within its numerical range.
         sa = np.maximum(s, MIN_TIME_SCALE)
         vmax = s * specs.JOINT_SPEED_LIMIT
         inp = self._inp
@@ -95,8 +96,8 @@ class JointInterpolator:
         # joints are planned independently, and as a last resort with a little
         # more acceleration headroom (the drives have it; the limits are soft).
         for relax in (1.0, 1.25, 2.0):
-            inp.max_acceleration = (ACCEL_LIMIT * sa * sa * relax).tolist()
-            inp.max_jerk = (JERK_LIMIT * sa * sa * sa * relax).tolist()
+            inp.max_acceleration = (ACCEL_LIMIT * sa * relax).tolist()
+            inp.max_jerk = (JERK_LIMIT * sa * relax).tolist()
             for sync in (ruckig.Synchronization.Time, ruckig.Synchronization.No):
                 inp.synchronization = sync
                 try:

@@ -1,0 +1,101 @@
+"""Response and request models of the REST API."""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+from pydantic import BaseModel, Field
+
+from policy_store import ProductionContext
+
+
+class Health(BaseModel):
+    status: Literal["ok", "not_ready"]
+    detail: str = ""
+
+
+class PrioritiesIn(BaseModel):
+    weights: list[float] = Field(
+        description="six non-negative weights (throughput, cycle_time, energy, precision, "
+        "wear, safety); normalised to sum 1"
+    )
+
+
+class Priorities(BaseModel):
+    weights: dict[str, float]
+    source: Literal["explicit", "context"]
+    context: ProductionContext
+
+
+class SwitchResult(BaseModel):
+    requested: list[float]
+    entry: str
+    mode: str
+    switch_pending: bool
+    archive: str | None = None
+    entries: int | None = None
+
+
+class EntryOut(BaseModel):
+    id: str
+    file: str
+    weights: dict[str, float]
+    objectives: dict[str, float]
+    ci95: dict[str, float]
+    kpis: dict[str, float | None]
+    episodes: int
+
+
+class PolicyList(BaseModel):
+    archive: str
+    version: int
+    pinned: str | None
+    active: str
+    entries: list[EntryOut]
+
+
+class ArchiveInfo(BaseModel):
+    id: str
+    version: int
+    path: str
+    entries: int
+    created_at: str
+    algorithm: str
+    source_commit: str
+
+
+class Status(BaseModel):
+    state: str
+    phase: str
+    tick: int
+    sim_time: float
+    active: dict[str, Any]
+    requested_weights: dict[str, float]
+    context: ProductionContext
+    pinned: str | None
+    archive: ArchiveInfo
+    loop: dict[str, float]
+    kpis: dict[str, float | None]
+    totals: dict[str, float]
+    safety: dict[str, Any]
+    last_switch: dict[str, Any] | None
+
+
+class ControlResult(BaseModel):
+    state: str
+
+
+class AuditOut(BaseModel):
+    id: int
+    ts: float
+    actor: str
+    role: str
+    interface: str
+    action: str
+    old: Any = None
+    new: Any = None
+    detail: str | None = None
+
+
+class AuditList(BaseModel):
+    records: list[AuditOut]

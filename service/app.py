@@ -1,0 +1,101 @@
+"""The FastAPI app: its lifespan brings up the store, the audit log, the control loop and OPC UA."""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import AsyncIterator, Awaitable, Callable
+from contextlib import asynccontextmanager
+from pathlib import Path
+
+from fastapi import FastAPI, Request, Response
+from fastapi.routing import APIRoute
+
+from policy_store import PolicyStore
+from service.api.routes import api, health
+from service.audit import AuditLog
+from service.metrics import Metrics
+from service.opcua_server import OpcUaServer
+from service.runtime import SYSTEM, Runtime
+from service.settings import Settings
+from sim_client.cell import Cell
+from sim_client.config import CellConfig
+from sim_client.layout import layouts_dict
+
+log = logging.getLogger(__name__)
+
+#: The embedded default archive, committed with the code (see docs/training.md).
+DEFAULT_ARCHIVE = Path(__file__).resolve().parent.parent / "policy_store" / "default_archive"
+
+
+def archive_path(settings: Settings) -> Path:
+    return settings.archive if settings.archive is not None else DEFAULT_ARCHIVE
+
+
+def create_app(settings: Settings) -> FastAPI:
+    """The service app; everything stateful starts in its lifespan, on the server's event loop."""
+    settings.check_secrets()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        cell_config = CellConfig()
+        store = PolicyStore(
+            layouts_dict(), expected_config_hash=cell_config.config_hash(), history=5, mode=settings.selection_mode
+        )
+        path = archive_path(settings)
+        archive = store.load(path)  # a bad archive at start-up is fatal: there is nothing to fall back to
+        log.info("archive %s: %d entries from %s", archive.archive_id, len(archive.entries), path)
+        audit = AuditLog(settings.data_dir / "audit.db")
+        metrics = Metrics()
+        runtime = Runtime(settings, store, audit, metrics, Cell(cell_config))
+        opcua = OpcUaServer(runtime, settings)
+        app.state.runtime = runtime
+        app.state.api_keys = settings.api_keys()
+        app.state.opcua = opcua
+        await audit.record(
+            SYSTEM.name, SYSTEM.role, SYSTEM.interface, "startup", None, archive.archive_id, detail=f"archive {path}"
+        )
+        # OPC UA first: building its address space keeps the loop busy for seconds,
+        # which would count as missed deadlines if the control loop already ran.
+        await opcua.start()
+        await runtime.start()
+        try:
+            yield
+        finally:
+            # SIGTERM lands here via uvicorn: brake the arm, close OPC UA sessions, flush the audit log.
+            await runtime.shutdown()
+            await opcua.stop()
+            await audit.record(
+                SYSTEM.name,
+                SYSTEM.role,
+                SYSTEM.interface,
+                "shutdown",
+                None,
+                None,
+                detail=f"{runtime.counts['ticks']} ticks, {runtime.counts['missed']} missed",
+            )
+            audit.close()
+            log.info("service stopped cleanly")
+
+    app = FastAPI(
+        title="APO-MORL edge service",
+        version="1.0",
+        summary="Priorities and production context in, a Pareto-optimal policy driving the UR5 cell out.",
+        lifespan=lifespan,
+    )
+    app.include_router(health)
+    app.include_router(api)
+
+    @app.middleware("http")
+    async def http_latency(request: Request, call_next: Callable[[Request], Awaitable[Response]]) -> Response:
+        t0 = time.perf_counter()
+        response = await call_next(request)
+        runtime: Runtime | None = getattr(request.app.state, "runtime", None)
+        route = request.scope.get("route")
+        if runtime is not None and isinstance(route, APIRoute):
+            runtime.metrics.http.labels(request.method, route.name, str(response.status_code)).observe(
+                time.perf_counter() - t0
+            )
+        return response
+
+    return app

@@ -1,0 +1,542 @@
+"""The control runtime: the 20 Hz loop, policy switching, safety filter, KPIs and the audit trail.
+
+Threading: REST and OPC UA handlers run on the event loop; each tick's compute
+(observation, ONNX inference, safety filter, 25 physics steps) runs on one
+dedicated worker thread, so the loop stays responsive while MuJoCo works.
+Switch requests are recorded on the event loop and applied by the loop at the
+next tick boundary, so a tick always runs one entry from start to end.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import math
+import time
+from collections import deque
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from policy_store import ArchiveError, ContextAdapter, PolicyStore, ProductionContext
+from policy_store.store import Selection
+from service.audit import AuditLog
+from service.metrics import Metrics
+from service.settings import Role, Settings
+from sim_client import layout
+from sim_client.cell import Cell
+from sim_client.safety import filter_action
+from sim_client.scripted import scripted_action
+
+log = logging.getLogger(__name__)
+
+Interface = Literal["rest", "opcua", "ui", "system"]
+ControlCommand = Literal["start", "stop", "estop", "reset"]
+RunState = Literal["running", "stopped", "estop"]
+LATE_THRESHOLD = 0.001  # s: a tick starting later than this after its deadline is "late"
+WINDOW = 2400  # ticks kept for the rolling loop statistics (2 min at 20 Hz)
+
+
+class InputError(ValueError):
+    """A request the service refuses; the message says exactly why."""
+
+
+@dataclass(frozen=True)
+class Actor:
+    """Who asks: a user name (or API key role), their role and the interface used."""
+
+    name: str
+    role: Role
+    interface: Interface
+
+
+SYSTEM = Actor("system", "admin", "system")
+
+
+def check_weights(weights: Sequence[float] | NDArray[np.floating]) -> NDArray[np.float64]:
+    """Six finite, non-negative weights, not all zero; returns them normalised to sum 1."""
+    try:
+        w = np.asarray(weights, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"weights must be six numbers: {exc}") from exc
+    if w.shape != (layout.N_OBJECTIVES,):
+        raise InputError(
+            f"weights must have {layout.N_OBJECTIVES} values ({', '.join(layout.OBJECTIVES)}), got {w.size}"
+        )
+    if not np.all(np.isfinite(w)):
+        raise InputError("weights must be finite (no NaN or infinity)")
+    if np.any(w < 0):
+        bad = [layout.OBJECTIVES[i] for i in np.flatnonzero(w < 0)]
+        raise InputError(f"weights must be non-negative; negative: {', '.join(bad)}")
+    if w.sum() <= 0:
+        raise InputError("weights must not all be zero")
+    return w / w.sum()
+
+
+@dataclass
+class PendingSwitch:
+    selection: Selection
+    requested_at: float  # time.monotonic() (= the event loop clock)
+    actor: Actor
+
+    @property
+    def interface(self) -> Interface:
+        return self.actor.interface
+
+
+@dataclass
+class TickSnapshot:
+    """What the loop publishes after every tick (REST status, OPC UA nodes, the page)."""
+
+    tick: int = 0
+    time: float = 0.0  # simulated seconds since the service started
+    wall: float = 0.0  # unix time
+    state: RunState = "stopped"
+    phase: str = "idle"
+    episode: int = 0
+    joint_pos: list[float] = field(default_factory=lambda: [0.0] * 6)
+    joint_vel: list[float] = field(default_factory=lambda: [0.0] * 6)
+    tcp_speed: float = 0.0
+    belt_speed: float = 0.0
+    person_radius: float = 3.0
+    person_separation: float = 3.0
+    protective_stop: bool = False
+    reduced_speed: bool = False
+    fallback_active: bool = False
+    entry: str = ""
+    entry_weights: list[float] = field(default_factory=list)
+    predicted: list[float] = field(default_factory=list)
+    kpis: dict[str, float | None] = field(default_factory=dict)
+    totals: dict[str, float] = field(default_factory=dict)
+    loop: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class TickResult:
+    snapshot: TickSnapshot
+    compute_s: float
+    inference_s: float
+    fallback: str | None
+
+
+class Runtime:
+    """Owns the cell, the policy store, the context adapter and the loop."""
+
+    def __init__(
+        self, settings: Settings, store: PolicyStore, audit: AuditLog, metrics: Metrics, cell: Cell | None = None
+    ) -> None:
+        self.settings = settings
+        self.store = store
+        self.audit = audit
+        self.metrics = metrics
+        self.cell = cell or Cell()
+        self.adapter = ContextAdapter()
+        self.requested = np.full(layout.N_OBJECTIVES, 1.0 / layout.N_OBJECTIVES)
+        self.context = ProductionContext()
+        self.state: RunState = "stopped"
+        self.selection: Selection = store.select(self.requested)
+        self.pending: PendingSwitch | None = None
+        self.snapshot = TickSnapshot()
+        self.listeners: list[Callable[[TickSnapshot], None]] = []
+        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="control")
+        self._task: asyncio.Task[None] | None = None
+        self._stopping = False
+        self._episode = 0
+        self._seed = settings.seed
+        self._compute: deque[float] = deque(maxlen=WINDOW)
+        self._lateness: deque[float] = deque(maxlen=WINDOW)
+        self._inference: deque[float] = deque(maxlen=WINDOW)
+        self._switch_latency: deque[float] = deque(maxlen=200)
+        self.counts = {"ticks": 0, "late": 0, "missed": 0, "fallbacks": 0, "switches": 0, "rejected": 0}
+        self.totals = {
+            "placed_ok": 0.0,
+            "misrouted": 0.0,
+            "dropped": 0.0,
+            "missed": 0.0,
+            "collisions": 0.0,
+            "energy_j": 0.0,
+            "episodes": 0.0,
+        }
+        self._fallback_action = scripted_action()
+        self.last_switch: dict[str, Any] | None = None
+        self._tasks: set[asyncio.Task[Any]] = set()
+        self.cell.reset(self._seed, self.selection.entry.weights)
+        self.metrics.set_active_entry(self.selection.id, store.active.archive_id)
+        self.metrics.archive_version.set(store.version)
+
+    # --- lifecycle -----------------------------------------------------------------
+    async def start(self) -> None:
+        if self.settings.autostart:
+            self.state = "running"
+        self._task = asyncio.create_task(self._loop(), name="control-loop")
+        self.metrics.loop_running.set(1)
+
+    @property
+    def running(self) -> bool:
+        return self._task is not None and not self._task.done()
+
+    async def shutdown(self, brake_ticks: int = 20) -> None:
+        """Protective stop: brake the arm over a few ticks, then end the loop."""
+        if self._task is None:
+            return
+        self._stopping = True
+        self.state = "stopped"
+        for _ in range(brake_ticks):
+            await asyncio.sleep(self.settings.control_period)
+            if max(abs(v) for v in self.snapshot.joint_vel) < 1e-3:
+                break
+        self._task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await self._task
+        self.metrics.loop_running.set(0)
+        self._executor.shutdown(wait=True)
+        if self._tasks:  # audit records of the last switches
+            await asyncio.gather(*self._tasks, return_exceptions=True)
+        log.info(
+            "control loop stopped after %d ticks; arm at rest: %s",
+            self.counts["ticks"],
+            max(abs(v) for v in self.snapshot.joint_vel) < 1e-3,
+        )
+
+    # --- requests ------------------------------------------------------------------
+    def reject(self, interface: Interface) -> None:
+        self.counts["rejected"] += 1
+        self.metrics.rejected.labels(interface=interface).inc()
+
+    async def set_priorities(
+        self, weights: Sequence[float], actor: Actor, received: float | None = None
+    ) -> dict[str, Any]:
+        t = received if received is not None else time.monotonic()
+        try:
+            w = check_weights(weights)
+        except InputError:
+            self.reject(actor.interface)
+            raise
+        old = self.requested.tolist()
+        self.requested = w
+        await self.audit.record(actor.name, actor.role, actor.interface, "priorities", old, w.tolist())
+        return await self._reselect(actor, t)
+
+    async def set_context(
+        self, context: ProductionContext, actor: Actor, received: float | None = None
+    ) -> dict[str, Any]:
+        t = received if received is not None else time.monotonic()
+        old_ctx, old_w = self.context.model_dump(), self.requested.tolist()
+        self.context = context
+        self.requested = np.asarray(self.adapter.update(context), dtype=np.float64)
+        await self.audit.record(
+            actor.name,
+            actor.role,
+            actor.interface,
+            "context",
+            old_ctx,
+            context.model_dump(),
+            detail=f"weights {old_w} -> {self.requested.tolist()}",
+        )
+        return await self._reselect(actor, t)
+
+    async def pin(self, entry_id: str, actor: Actor, received: float | None = None) -> dict[str, Any]:
+        t = received if received is not None else time.monotonic()
+        old = self.store.pinned
+        try:
+            self.store.pin(entry_id)
+        except ArchiveError:
+            self.reject(actor.interface)
+            raise
+        await self.audit.record(actor.name, actor.role, actor.interface, "pin", old, entry_id)
+        return await self._reselect(actor, t)
+
+    async def unpin(self, actor: Actor, received: float | None = None) -> dict[str, Any]:
+        t = received if received is not None else time.monotonic()
+        old = self.store.pinned
+        self.store.unpin()
+        await self.audit.record(actor.name, actor.role, actor.interface, "unpin", old, None)
+        return await self._reselect(actor, t)
+
+    async def load_archive(self, path: Path, actor: Actor) -> dict[str, Any]:
+        """Validate and hot-swap an archive (in a thread: ONNX loading takes a while)."""
+        old = self.store.active.archive_id
+        loop = asyncio.get_running_loop()
+        try:
+            archive = await loop.run_in_executor(None, self.store.load, path)
+        except ArchiveError as exc:
+            self.reject(actor.interface)
+            await self.audit.record(
+                actor.name, actor.role, actor.interface, "archive_refused", old, str(path), detail=str(exc)
+            )
+            raise
+        self.metrics.archive_version.set(self.store.version)
+        await self.audit.record(
+            actor.name,
+            actor.role,
+            actor.interface,
+            "archive",
+            old,
+            archive.archive_id,
+            detail=f"{len(archive.entries)} entries from {path}",
+        )
+        return {
+            "archive": archive.archive_id,
+            "entries": len(archive.entries),
+            **await self._reselect(actor, time.monotonic()),
+        }
+
+    async def rollback(self, actor: Actor) -> dict[str, Any]:
+        old = self.store.active.archive_id
+        try:
+            archive = self.store.rollback()
+        except ArchiveError:
+            self.reject(actor.interface)
+            raise
+        self.metrics.archive_version.set(self.store.version)
+        await self.audit.record(actor.name, actor.role, actor.interface, "rollback", old, archive.archive_id)
+        return {
+            "archive": archive.archive_id,
+            "entries": len(archive.entries),
+            **await self._reselect(actor, time.monotonic()),
+        }
+
+    async def control(self, command: ControlCommand, actor: Actor) -> RunState:
+        old = self.state
+        if command == "estop":
+            self.state = "estop"
+        elif command == "reset":
+            if self.state == "estop":
+                self.state = "stopped"
+        elif command == "start":
+            if self.state == "estop":
+                self.reject(actor.interface)
+                raise InputError("the emergency stop is latched: reset it before starting")
+            self.state = "running"
+        elif command == "stop":
+            if self.state != "estop":
+                self.state = "stopped"
+        else:
+            self.reject(actor.interface)
+            raise InputError(f"unknown command {command!r}")
+        self.metrics.estop.set(1 if self.state == "estop" else 0)
+        await self.audit.record(actor.name, actor.role, actor.interface, command, old, self.state)
+        return self.state
+
+    async def _reselect(self, actor: Actor, received: float) -> dict[str, Any]:
+        selection = self.store.select(self.requested, self.settings.selection_mode)
+        current = self.pending.selection if self.pending is not None else self.selection
+        changed = selection.entry is not current.entry or selection.archive is not current.archive
+        if changed:
+            self.pending = PendingSwitch(selection, received, actor)
+        return {
+            "requested": self.requested.tolist(),
+            "entry": selection.id,
+            "mode": selection.mode,
+            "switch_pending": changed,
+        }
+
+    # --- the loop ------------------------------------------------------------------
+    async def _loop(self) -> None:
+        loop = asyncio.get_running_loop()
+        period = self.settings.control_period
+        deadline = loop.time()
+        while True:
+            start = loop.time()
+            lateness = max(0.0, start - deadline)
+            switch = self._apply_pending()
+            try:
+                result = await loop.run_in_executor(self._executor, self._tick, self.selection, self.state, switch)
+            except Exception:  # pragma: no cover - a bug, not bad input: keep the loop alive and visible
+                log.exception("tick failed")
+                result = None
+            self._account(lateness, result, switch, start)
+            deadline += period
+            now = loop.time()
+            if now > deadline:
+                # Overran the next deadline: count it and skip the slots we missed, so
+                # the schedule stays on the absolute grid instead of drifting.
+                skipped = math.floor((now - deadline) / period) + 1
+                self.counts["missed"] += skipped
+                self.metrics.missed.inc(skipped)
+                deadline += skipped * period
+            await asyncio.sleep(max(0.0, deadline - loop.time()))
+
+    def _apply_pending(self) -> PendingSwitch | None:
+        p = self.pending
+        if p is None:
+            return None
+        self.pending = None
+        self.selection = p.selection
+        return p
+
+    def _tick(self, selection: Selection, state: RunState, switch: PendingSwitch | None) -> TickResult:
+        """One control tick on the worker thread."""
+        t0 = time.perf_counter()
+        cell = self.cell
+        if switch is not None:
+            cell.set_weights(selection.entry.weights)
+        obs = cell.observation()
+        fallback: str | None = None
+        ti = time.perf_counter()
+        try:
+            action = selection.act(obs)
+            if not np.all(np.isfinite(action)):
+                fallback = "non_finite"
+        except Exception:
+            log.exception("inference failed for %s", selection.id)
+            fallback = "inference_error"
+            action = self._fallback_action
+        inference = time.perf_counter() - ti
+        if fallback is not None:
+            action = self._fallback_action
+        verdict = filter_action(action, cell.data.qpos[:6], cell.person_radius)
+        stop = verdict.protective_stop or state != "running"
+        result = cell.step(
+            verdict.action,
+            protective_stop=stop,
+            speed_scale=verdict.speed_scale,
+            belt_cap=0.0 if state != "running" else verdict.belt_cap,
+        )
+        if result.terminated or result.truncated:
+            self._close_episode()
+        snap = self._snapshot(selection, state, verdict.reduced, stop, fallback is not None)
+        return TickResult(snap, time.perf_counter() - t0, inference, fallback)
+
+    def _close_episode(self) -> None:
+        k = self.cell.kpi
+        for key in ("placed_ok", "misrouted", "dropped", "missed", "collisions"):
+            self.totals[key] += getattr(k, key)
+        self.totals["energy_j"] += k.energy
+        self.totals["episodes"] += 1
+        self._episode += 1
+        self.cell.reset(self._seed + self._episode, self.selection.entry.weights)
+
+    def _snapshot(
+        self, selection: Selection, state: RunState, reduced: bool, stop: bool, fallback: bool
+    ) -> TickSnapshot:
+        cell, k = self.cell, self.cell.kpi
+        summary_n = k.placed_ok
+        minutes = max(k.t, 1e-9) / 60.0
+        cycles = k.cycles
+        kpis: dict[str, float | None] = {
+            "throughput_ppm": summary_n / minutes if k.t > 0 else 0.0,
+            "cycle_time_s": float(np.mean(cycles)) if cycles else None,
+            "energy_per_placement_j": k.energy / summary_n if summary_n else None,
+            "placement_error_mm": float(np.mean(k.pos_errors_mm)) if k.pos_errors_mm else None,
+            "wear_per_placement": k.wear_index / summary_n if summary_n else None,
+            "min_separation_m": None if math.isinf(k.min_separation) else k.min_separation,
+            "placed_ok": float(summary_n),
+            "collisions": float(k.collisions),
+            "success_rate": summary_n / max(1, k.resolved),
+        }
+        entry = selection.entry
+        return TickSnapshot(
+            tick=self.counts["ticks"] + 1,
+            time=cell.time,
+            wall=time.time(),
+            state=state,
+            phase=cell.controller.phase,
+            episode=self._episode,
+            joint_pos=[float(x) for x in cell.data.qpos[:6]],
+            joint_vel=[float(x) for x in cell.data.qvel[:6]],
+            tcp_speed=cell.tcp_speed,
+            belt_speed=cell.belt_speed,
+            person_radius=cell.person_radius,
+            person_separation=cell.person_separation,
+            protective_stop=stop,
+            reduced_speed=reduced,
+            fallback_active=fallback,
+            entry=entry.id,
+            entry_weights=entry.weights.tolist(),
+            predicted=list(entry.entry.objectives.mean),
+            kpis=kpis,
+            totals={
+                **self.totals,
+                "energy_j": self.totals["energy_j"] + k.energy,
+                "placed_ok": self.totals["placed_ok"] + summary_n,
+            },
+        )
+
+    def _account(
+        self, lateness: float, result: TickResult | None, switch: PendingSwitch | None, started: float
+    ) -> None:
+        m = self.metrics
+        self.counts["ticks"] += 1
+        m.ticks.inc()
+        self._lateness.append(lateness)
+        m.tick_lateness.observe(lateness)
+        if lateness > LATE_THRESHOLD:
+            self.counts["late"] += 1
+            m.late_ticks.inc()
+        if result is None:
+            return
+        self._compute.append(result.compute_s)
+        self._inference.append(result.inference_s)
+        m.tick_compute.observe(result.compute_s)
+        m.inference.observe(result.inference_s)
+        m.fallback_active.set(1 if result.fallback else 0)
+        if result.fallback:
+            self.counts["fallbacks"] += 1
+            m.fallbacks.labels(reason=result.fallback).inc()
+        if switch is not None:
+            # From the request to the start of the first tick that runs the new entry.
+            latency = max(0.0, started - switch.requested_at)
+            self._switch_latency.append(latency)
+            m.switch_latency.labels(interface=switch.interface).observe(latency)
+            self.counts["switches"] += 1
+            m.switches.labels(interface=switch.interface).inc()
+            m.set_active_entry(switch.selection.id, switch.selection.archive.archive_id)
+            previous = self.last_switch["entry"] if self.last_switch else None
+            self.last_switch = {
+                "entry": switch.selection.id,
+                "interface": switch.interface,
+                "latency_s": latency,
+                "tick": self.counts["ticks"],
+            }
+            self._background(
+                self.audit.record(
+                    switch.actor.name,
+                    switch.actor.role,
+                    switch.interface,
+                    "switch",
+                    previous,
+                    switch.selection.id,
+                    detail=f"archive {switch.selection.archive.archive_id}, latency {latency * 1000:.1f} ms",
+                )
+            )
+        snap = result.snapshot
+        snap.loop = self.loop_stats()
+        m.protective_stop.set(1 if snap.protective_stop else 0)
+        for key, gauge in m.kpi.items():
+            v = snap.kpis.get(key)
+            if v is not None:
+                gauge.set(v)
+        self.snapshot = snap
+        for listener in self.listeners:
+            try:
+                listener(snap)
+            except Exception:  # pragma: no cover - a listener must not stop the loop
+                log.exception("tick listener failed")
+
+    def _background(self, coro: Any) -> None:
+        """Run a coroutine off the tick path, keeping a reference until it finishes."""
+        task = asyncio.get_running_loop().create_task(coro)
+        self._tasks.add(task)
+        task.add_done_callback(self._tasks.discard)
+
+    def loop_stats(self) -> dict[str, float]:
+        def pct(values: deque[float], q: float) -> float:
+            return float(np.percentile(values, q)) * 1000.0 if values else 0.0
+
+        return {
+            **{k: float(v) for k, v in self.counts.items()},
+            "compute_p50_ms": pct(self._compute, 50),
+            "compute_p99_ms": pct(self._compute, 99),
+            "lateness_p50_ms": pct(self._lateness, 50),
+            "lateness_p99_ms": pct(self._lateness, 99),
+            "inference_p99_ms": pct(self._inference, 99),
+            "switch_p99_ms": pct(self._switch_latency, 99),
+            "period_ms": self.settings.control_period * 1000.0,
+        }
