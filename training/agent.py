@@ -19,6 +19,7 @@ from numpy.typing import NDArray
 from torch import nn
 
 from sim_client import layout
+from sim_client.scripted import scripted_action
 from training.config import ApoMorlConfig
 from training.nets import Actor, TwinCritic
 from training.replay import PrioritizedReplay
@@ -32,7 +33,9 @@ class ApoMorlAgent:
     def __init__(self, cfg: ApoMorlConfig) -> None:
         self.cfg = cfg
         torch.manual_seed(cfg.seed)
-        self.actor = Actor(cfg.actor_hidden)
+        prior = scripted_action() if cfg.action_prior == "scripted" else None
+        self.actor = Actor(cfg.actor_hidden, prior)
+        self.prior = torch.as_tensor(prior if prior is not None else np.zeros(layout.ACTION.size), dtype=torch.float32)
         self.critic = TwinCritic(cfg.critic_trunk)
         self.actor_target = copy.deepcopy(self.actor)
         self.critic_target = copy.deepcopy(self.critic)
@@ -91,7 +94,13 @@ class ApoMorlAgent:
         out = {"critic_loss": float(critic_loss.detach()), "q_scalar": float((q1.detach() * w).sum(-1).mean())}
         self.updates += 1
         if self.updates % cfg.policy_delay == 0:
-            actor_loss = -(self.critic.q1(obs, self.actor(obs)) * w).sum(-1).mean()
+            pi = self.actor(obs)
+            q = (self.critic.q1(obs, pi) * w).sum(-1)
+            # TD3+BC's normalisation: the Q term has unit scale whatever the reward
+            # scale, so prior_coef means the same in every run.
+            actor_loss = -(q / q.abs().mean().detach().clamp_min(1e-6)).mean()
+            if cfg.action_prior != "none" and cfg.prior_coef > 0:
+                actor_loss = actor_loss + cfg.prior_coef * (pi - self.prior).pow(2).mean()
             self.actor_opt.zero_grad(set_to_none=True)
             actor_loss.backward()
             nn.utils.clip_grad_norm_(self.actor.parameters(), 10.0)

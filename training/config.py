@@ -41,6 +41,10 @@ class ApoMorlConfig:
     """actor layers (the article's 3 x 256)."""
     critic_trunk: tuple[int, ...] = (128, 128)
     """shared trunk of the six objective heads."""
+    action_prior: Literal["scripted", "none"] = "scripted"
+    """the actor starts at the scripted set point and is pulled back towards it (TD3+BC-style)."""
+    prior_coef: float = 0.4
+    """weight of the squared distance to the prior in the actor loss (Q term normalised to 1)."""
     twin_critics: bool = True
     """clipped double Q against overestimation."""
     policy_delay: int = 2

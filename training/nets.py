@@ -40,14 +40,26 @@ class ObsNormalizer(nn.Module):
 class Actor(nn.Module):
     """pi(s, w) -> a in [-1, 1]^10. The weights w are part of the observation."""
 
-    def __init__(self, hidden: tuple[int, ...] = (256, 256, 256)) -> None:
+    def __init__(self, hidden: tuple[int, ...] = (256, 256, 256), prior: NDArray[np.floating] | None = None) -> None:
         super().__init__()
         obs_dim, act_dim = layout.OBSERVATION.size, layout.ACTION.size
         self.norm = ObsNormalizer(layout.OBSERVATION.low, layout.OBSERVATION.high)
         self.body = _mlp([obs_dim, *hidden, act_dim])
+        # The output is tanh(body + atanh(prior)): with a prior, the untrained actor
+        # already acts as the prior does, and learning moves it from there.
+        logit = np.zeros(act_dim) if prior is None else np.arctanh(np.clip(prior, -0.99, 0.99))
+        self.register_buffer("prior_logit", torch.as_tensor(logit, dtype=torch.float32))
+        if prior is not None:
+            last = self.body[-1]
+            assert isinstance(last, nn.Linear)
+            with torch.no_grad():
+                last.weight.mul_(0.01)
+                last.bias.zero_()
+
+    prior_logit: torch.Tensor
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return torch.tanh(self.body(self.norm(obs)))
+        return torch.tanh(self.body(self.norm(obs)) + self.prior_logit)
 
 
 class MultiObjectiveCritic(nn.Module):
