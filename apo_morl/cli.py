@@ -28,6 +28,7 @@ app.command("serve")(service_cli.serve)
 
 bench_app = typer.Typer(no_args_is_help=True, help="Benchmarks that print numbers.")
 bench_app.command("store")(store_cli.store)
+bench_app.command("latency")(service_cli.latency)
 app.add_typer(bench_app, name="bench")
 
 

@@ -56,3 +56,52 @@ def serve(
         # The lifespan failed (a missing or refused archive, a port in use): uvicorn
         # logged why. Exit 3 is uvicorn's own code for a failed start-up.
         raise typer.Exit(3)
+
+
+def latency(
+    url: Annotated[str | None, typer.Option(help="a running service; default: start one (--dev) here")] = None,
+    opcua: Annotated[str | None, typer.Option(help="its OPC UA endpoint [default: HOST:4840]")] = None,
+    duration: Annotated[float, typer.Option(help="measured seconds")] = 60.0,
+    warmup: Annotated[float, typer.Option(help="seconds of the same load before measuring")] = 10.0,
+    rate: Annotated[float, typer.Option(help="open-loop REST requests per second")] = 20.0,
+    subscribers: Annotated[int, typer.Option(help="OPC UA subscribers")] = 5,
+    switch_every: Annotated[float, typer.Option(help="seconds between priority changes, per interface")] = 1.0,
+    api_key: Annotated[str, typer.Option(envvar="APO_BENCH_API_KEY", help="operator API key")] = "dev-operator",
+    opcua_user: Annotated[str | None, typer.Option(help="OPC UA operator (Basic256Sha256); none: anonymous")] = None,
+    opcua_password: Annotated[str | None, typer.Option(envvar="APO_BENCH_OPCUA_PASSWORD")] = None,
+    archive: Annotated[Path | None, typer.Option(help="archive to time and to serve locally")] = None,
+    json_out: Annotated[Path | None, typer.Option("--json", help="write raw percentiles here")] = None,
+) -> None:
+    """Latency of inference, ticks, switches and REST under load, beside the article's claims."""
+    from service.bench import BenchConfig, format_table, run, write_json
+
+    # asyncua warns about every revised subscription value; the table reports what matters.
+    logging.getLogger("asyncua").setLevel(logging.ERROR)
+
+    cfg = BenchConfig(
+        url=url,
+        opcua=opcua,
+        duration=duration,
+        warmup=warmup,
+        rate=rate,
+        subscribers=subscribers,
+        switch_every=switch_every,
+        api_key=api_key,
+        opcua_user=opcua_user,
+        opcua_password=opcua_password,
+        archive=archive,
+    )
+    typer.echo(
+        f"warm-up {warmup:g} s, then {duration:g} s at {rate:g} REST req/s with {subscribers} OPC UA "
+        f"subscribers and a priority change every {switch_every:g} s per interface ...",
+        err=True,
+    )
+    try:
+        result = asyncio.run(run(cfg))
+    except (RuntimeError, OSError, ValueError) as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(1) from exc
+    typer.echo(format_table(result))
+    if json_out is not None:
+        write_json(result, json_out)
+        typer.echo(f"raw results: {json_out}", err=True)

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, PlatformCollector, ProcessCollector
 
 #: From 10 us up: inference and tick compute live in the 10 us - 10 ms decade.
 BUCKETS = (1e-5, 2.5e-5, 5e-5, 1e-4, 2.5e-4, 5e-4, 1e-3, 2.5e-3, 5e-3, 1e-2, 2.5e-2, 5e-2, 0.1, 0.25, 0.5, 1.0, 2.5)
@@ -13,6 +13,9 @@ class Metrics:
 
     def __init__(self) -> None:
         r = self.registry = CollectorRegistry()
+        # process_resident_memory_bytes, CPU seconds, open fds; python_info.
+        ProcessCollector(registry=r)
+        PlatformCollector(registry=r)
         self.inference = Histogram(
             "apo_inference_seconds", "ONNX policy inference per tick", buckets=BUCKETS, registry=r
         )

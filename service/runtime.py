@@ -41,6 +41,7 @@ ControlCommand = Literal["start", "stop", "estop", "reset"]
 RunState = Literal["running", "stopped", "estop"]
 LATE_THRESHOLD = 0.001  # s: a tick starting later than this after its deadline is "late"
 WINDOW = 2400  # ticks kept for the rolling loop statistics (2 min at 20 Hz)
+SAMPLES = 24_000  # raw tick samples kept for the benchmark (20 min at 20 Hz)
 
 
 class InputError(ValueError):
@@ -153,6 +154,9 @@ class Runtime:
         self._lateness: deque[float] = deque(maxlen=WINDOW)
         self._inference: deque[float] = deque(maxlen=WINDOW)
         self._switch_latency: deque[float] = deque(maxlen=200)
+        # Raw samples for the latency benchmark: 20 minutes of ticks, the last 5000 switches.
+        self.samples: deque[tuple[int, float, float, float]] = deque(maxlen=SAMPLES)
+        self.switch_samples: deque[tuple[int, str, float]] = deque(maxlen=5000)
         self.counts = {"ticks": 0, "late": 0, "missed": 0, "fallbacks": 0, "switches": 0, "rejected": 0}
         self.totals = {
             "placed_ok": 0.0,
@@ -474,6 +478,7 @@ class Runtime:
             return
         self._compute.append(result.compute_s)
         self._inference.append(result.inference_s)
+        self.samples.append((self.counts["ticks"], result.compute_s, lateness, result.inference_s))
         m.tick_compute.observe(result.compute_s)
         m.inference.observe(result.inference_s)
         m.fallback_active.set(1 if result.fallback else 0)
@@ -484,6 +489,7 @@ class Runtime:
             # From the request to the start of the first tick that runs the new entry.
             latency = max(0.0, started - switch.requested_at)
             self._switch_latency.append(latency)
+            self.switch_samples.append((self.counts["ticks"], switch.interface, latency))
             m.switch_latency.labels(interface=switch.interface).observe(latency)
             self.counts["switches"] += 1
             m.switches.labels(interface=switch.interface).inc()

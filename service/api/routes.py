@@ -26,11 +26,13 @@ from service.api.schemas import (
     ControlResult,
     EntryOut,
     Health,
+    LoopSamples,
     PolicyList,
     Priorities,
     PrioritiesIn,
     Status,
     SwitchResult,
+    SwitchSample,
 )
 from service.runtime import InputError, Runtime
 from sim_client.layout import OBJECTIVES
@@ -120,6 +122,19 @@ async def get_status(rt: RuntimeDep, _: Viewer) -> Status:
             "fallback_active": s.fallback_active,
         },
         last_switch=rt.last_switch,
+    )
+
+
+@api.get("/loop/samples", response_model=LoopSamples, name="loop_samples", tags=["status"])
+async def loop_samples(rt: RuntimeDep, _: Viewer, since_tick: Annotated[int, Query(ge=0)] = 0) -> LoopSamples:
+    ticks = [s for s in rt.samples if s[0] > since_tick]
+    return LoopSamples(
+        first_tick=ticks[0][0] if ticks else since_tick + 1,
+        compute_s=[s[1] for s in ticks],
+        lateness_s=[s[2] for s in ticks],
+        inference_s=[s[3] for s in ticks],
+        switches=[SwitchSample(tick=t, interface=i, latency_s=v) for t, i, v in rt.switch_samples if t > since_tick],
+        counts={k: float(v) for k, v in rt.counts.items()},
     )
 
 

@@ -99,3 +99,20 @@ class AuditOut(BaseModel):
 
 class AuditList(BaseModel):
     records: list[AuditOut]
+
+
+class SwitchSample(BaseModel):
+    tick: int
+    interface: str
+    latency_s: float
+
+
+class LoopSamples(BaseModel):
+    """Raw per-tick timings after `since_tick` (the latency benchmark reads these)."""
+
+    first_tick: int = Field(description="tick of the first sample returned")
+    compute_s: list[float]
+    lateness_s: list[float]
+    inference_s: list[float]
+    switches: list[SwitchSample]
+    counts: dict[str, float]
