@@ -119,6 +119,16 @@ class TickSnapshot:
 
 
 @dataclass(frozen=True)
+class RenderState:
+    """What a renderer needs to draw the cell: copied on the control thread after each tick."""
+
+    time: float
+    qpos: NDArray[np.float64]
+    mocap_pos: NDArray[np.float64]
+    mocap_quat: NDArray[np.float64]
+
+
+@dataclass(frozen=True)
 class TickResult:
     snapshot: TickSnapshot
     compute_s: float
@@ -171,6 +181,8 @@ class Runtime:
         self.last_switch: dict[str, Any] | None = None
         self._tasks: set[asyncio.Task[Any]] = set()
         self.cell.reset(self._seed, self.selection.entry.weights)
+        d = self.cell.data
+        self.render_state = RenderState(0.0, d.qpos.copy(), d.mocap_pos.copy(), d.mocap_quat.copy())
         self.metrics.set_active_entry(self.selection.id, store.active.archive_id)
         self.metrics.archive_version.set(store.version)
 
@@ -406,6 +418,9 @@ class Runtime:
         if result.terminated or result.truncated:
             self._close_episode()
         snap = self._snapshot(selection, state, verdict.reduced, stop, fallback is not None)
+        d = cell.data
+        # A copy for the page's cell view: a renderer thread reads it, never the live data.
+        self.render_state = RenderState(cell.time, d.qpos.copy(), d.mocap_pos.copy(), d.mocap_quat.copy())
         return TickResult(snap, time.perf_counter() - t0, inference, fallback)
 
     def _close_episode(self) -> None:
