@@ -23,6 +23,7 @@ from pymoo.util.ref_dirs import get_reference_directions
 
 from sim_client.cell import Cell
 from sim_client.layout import ACTION, N_OBJECTIVES
+from sim_client.scripted import scripted_action
 from training.algorithms import Trained, TrainRequest
 from training.apo_morl import ticks_per_episode
 from training.evaluate import Deployment, hypervolume
@@ -84,13 +85,17 @@ def train(req: TrainRequest, name: str) -> Trained:
     problem = CellProblem(cell, req.seed)
     n_evals = max(4, req.ticks // ticks_per_episode(req.cell_config))
     pop = int(max(N_OBJECTIVES, min(20, n_evals // 5)))  # MOEA/D needs a direction per objective at least
+    # The same prior knowledge APO-MORL's actor starts from: the scripted set point is
+    # one individual of the first population; the rest are uniform.
+    x0 = np.random.default_rng(req.seed).uniform(-1.0, 1.0, size=(pop, ACTION.size))
+    x0[0] = scripted_action()
     if name == "nsga2":
-        algo: Any = NSGA2(pop_size=pop)
+        algo: Any = NSGA2(pop_size=pop, sampling=x0)
     elif name == "spea2":
-        algo = SPEA2(pop_size=pop)
+        algo = SPEA2(pop_size=pop, sampling=x0)
     elif name == "moead":
         ref = get_reference_directions("energy", N_OBJECTIVES, pop, seed=1)
-        algo = MOEAD(ref, n_neighbors=max(2, min(pop - 1, 5)), prob_neighbor_mating=0.7)
+        algo = MOEAD(ref, n_neighbors=max(2, min(pop - 1, 5)), prob_neighbor_mating=0.7, sampling=x0)
     else:
         raise ValueError(f"unknown pymoo algorithm {name!r}")
     curve = _Curve(problem)

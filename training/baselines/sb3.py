@@ -12,6 +12,7 @@ from numpy.typing import NDArray
 from stable_baselines3 import DDPG, PPO, SAC
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.logger import configure
 from stable_baselines3.common.noise import NormalActionNoise
 
 from sim_client.env import SortingCellEnv
@@ -85,6 +86,8 @@ def train(req: TrainRequest, name: str) -> Trained:
         raise ValueError(f"unknown SB3 algorithm {name!r}")
     curve = _Curve(repeat)
     t0 = time.perf_counter()
+    # SB3's losses as CSV in the run directory (and no stray SB3-<date> folder in /tmp).
+    model.set_logger(configure(str(req.out_dir / "sb3_log"), ["csv"]))
     model.learn(total_timesteps=steps, callback=curve, progress_bar=False)
     wall = time.perf_counter() - t0
     model.save(req.out_dir / f"{name}.zip")
