@@ -88,6 +88,17 @@ async def _call_with_user(self: InternalSession, params: list[ua.CallMethodReque
 InternalSession.call = _call_with_user  # type: ignore[method-assign]
 
 
+def _arg(name: str, datatype: int, doc: str, dims: int | None = None) -> ua.Argument:
+    """A named, typed method argument (a fixed-length array when dims is given)."""
+    return ua.Argument(
+        Name=name,
+        DataType=ua.NodeId(ua.Int32(datatype)),
+        ValueRank=1 if dims else -1,
+        ArrayDimensions=[ua.UInt32(dims)] if dims else [],
+        Description=ua.LocalizedText(doc),
+    )
+
+
 def _status(code: int) -> ua.StatusCode:
     return ua.StatusCode(ua.UInt32(code))
 
@@ -279,7 +290,11 @@ class OpcUaServer:
             n.priorities.append(node)
             self._writable[node.nodeid] = self._priority_writer(i)
         await pri.add_method(
-            ns, "SetPriorities", self._m_set_priorities, [ua.VariantType.Double], [ua.VariantType.String]
+            ns,
+            "SetPriorities",
+            self._m_set_priorities,
+            [_arg("Weights", ua.ObjectIds.Double, "six non-negative weights in objective order", dims=6)],
+            [_arg("Entry", ua.ObjectIds.String, "the entry selected")],
         )
         ctx = await opt.add_object(ns, "Context")
         for name, (_attr, vtype, default) in CONTEXT_FIELDS.items():
@@ -291,14 +306,14 @@ class OpcUaServer:
             "SetContext",
             self._m_set_context,
             [
-                ua.VariantType.Double,
-                ua.VariantType.String,
-                ua.VariantType.Boolean,
-                ua.VariantType.Boolean,
-                ua.VariantType.Boolean,
-                ua.VariantType.Double,
+                _arg("DemandRatio", ua.ObjectIds.Double, "production demand / target, >= 0"),
+                _arg("EnergyPrice", ua.ObjectIds.String, "peak, normal or off_peak"),
+                _arg("QualityAudit", ua.ObjectIds.Boolean, "a quality audit is running"),
+                _arg("MaintenanceDue", ua.ObjectIds.Boolean, "maintenance is due"),
+                _arg("PeoplePresent", ua.ObjectIds.Boolean, "people work in the cell"),
+                _arg("Hour", ua.ObjectIds.Double, "hour of the shift clock, 0-24; -1 for none"),
             ],
-            [ua.VariantType.String],
+            [_arg("Entry", ua.ObjectIds.String, "the entry selected")],
         )
         active = await opt.add_object(ns, "ActivePolicy")
         n.active_id = await self._var(active, "Id", self.runtime.selection.id, ua.VariantType.String)
@@ -311,9 +326,15 @@ class OpcUaServer:
         for name in LOOP_NAMES:
             n.loop[name] = await self._var(loop, name, 0.0, ua.VariantType.Double)
         await opt.add_method(
-            ns, "SelectPolicy", self._m_select_policy, [ua.VariantType.String], [ua.VariantType.String]
+            ns,
+            "SelectPolicy",
+            self._m_select_policy,
+            [_arg("EntryId", ua.ObjectIds.String, "archive entry to pin")],
+            [_arg("Entry", ua.ObjectIds.String, "the entry now selected")],
         )
-        await opt.add_method(ns, "EmergencyStop", self._m_estop, [], [ua.VariantType.String])
+        await opt.add_method(
+            ns, "EmergencyStop", self._m_estop, [], [_arg("State", ua.ObjectIds.String, "the run state")]
+        )
 
     # --- writes --------------------------------------------------------------------
     def _actor(self, user: User | None) -> Actor | None:
@@ -404,8 +425,15 @@ class OpcUaServer:
         # The request-level rules admitted the call, so the caller is an operator or admin.
         return self._actor(_caller.get()) or Actor("opcua", "operator", "opcua")
 
-    async def _m_set_priorities(self, parent: ua.NodeId, weights: ua.Variant) -> Any:
+    async def _m_set_priorities(self, parent: ua.NodeId, *args: ua.Variant) -> Any:
+        if len(args) != 1:
+            self.runtime.reject("opcua")
+            return _status(ua.StatusCodes.BadArgumentsMissing if not args else ua.StatusCodes.BadTooManyArguments)
+        weights = args[0]
         values = weights.Value if isinstance(weights, ua.Variant) else weights
+        if not isinstance(values, list):
+            self.runtime.reject("opcua")
+            return _status(ua.StatusCodes.BadTypeMismatch)
         try:
             result = await self.runtime.set_priorities(list(values or []), self._method_actor())
         except InputError as exc:
@@ -433,15 +461,18 @@ class OpcUaServer:
         await self._write_priorities()
         return [ua.Variant(result["entry"], ua.VariantType.String)]
 
-    async def _m_select_policy(self, parent: ua.NodeId, entry_id: ua.Variant) -> Any:
-        value = entry_id.Value if isinstance(entry_id, ua.Variant) else entry_id
+    async def _m_select_policy(self, parent: ua.NodeId, *args: ua.Variant) -> Any:
+        if len(args) != 1:
+            self.runtime.reject("opcua")
+            return _status(ua.StatusCodes.BadArgumentsMissing if not args else ua.StatusCodes.BadTooManyArguments)
+        value = args[0].Value if isinstance(args[0], ua.Variant) else args[0]
         try:
             result = await self.runtime.pin(str(value), self._method_actor())
         except ArchiveError:
             return _status(ua.StatusCodes.BadInvalidArgument)
         return [ua.Variant(result["entry"], ua.VariantType.String)]
 
-    async def _m_estop(self, parent: ua.NodeId) -> Any:
+    async def _m_estop(self, parent: ua.NodeId, *args: ua.Variant) -> Any:  # arguments ignored
         state = await self.runtime.control("estop", self._method_actor())
         return [ua.Variant(state, ua.VariantType.String)]
 

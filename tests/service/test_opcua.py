@@ -126,6 +126,8 @@ async def test_variable_writes_checked_for_range_and_type(service: Service, clie
             await pri.call_method(f"{ns}:SetPriorities", [0.5, -0.5, 0.2, 0.2, 0.3, 0.3])
         with pytest.raises(ua.UaStatusCodeError):
             await pri.call_method(f"{ns}:SetPriorities", [0.5, 0.5])
+        with pytest.raises(ua.uaerrors.BadTooManyArguments):  # six scalars instead of one Double[6]
+            await pri.call_method(f"{ns}:SetPriorities", 0.5, 0.1, 0.1, 0.1, 0.1, 0.1)
         opt = await node(c, "Optimiser")
         with pytest.raises(ua.uaerrors.BadInvalidArgument):
             await opt.call_method(f"{ns}:SelectPolicy", "no-such-entry")
