@@ -1,5 +1,5 @@
 # The two commands a fresh machine needs (Python 3.11 on PATH):
-#   make run    set up the runtime environment and start the edge service
+#   make run    set up the runtime environment and serve the embedded archive (--dev)
 #   make test   set up the full environment (trainer, peers, dev tools) and run every check
 PY ?= $(shell command -v python3.11 || command -v python3)
 VENV ?= .venv
@@ -23,7 +23,7 @@ $(VENV)/.full: pyproject.toml | $(BIN)/python
 	touch $@ $(VENV)/.runtime
 
 run: $(VENV)/.runtime
-	$(BIN)/apo-morl sim run --controller scripted --episodes 3 --seed 1000
+	$(BIN)/apo-morl serve --dev
 
 test: $(VENV)/.full lint typecheck pytest
 
