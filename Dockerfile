@@ -1,0 +1,104 @@
+# The APO-MORL edge service: runtime dependencies only (no torch, no [train]/[peers] extras).
+#
+#   docker build -t apo-morl:0.1.0 .
+#   buildah build --format docker --layers -t apo-morl:0.1.0 .
+#
+# Build args:
+#   BASE_IMAGE     a Python 3.11 image on Debian (default python:3.11-slim). Anything with
+#                  python3 + venv, apt and useradd works, e.g. a debootstrapped bookworm.
+# Build secret (optional):
+#   extra_ca       a PEM bundle pip should trust in addition to the base image's CAs, for
+#                  TLS-inspecting proxies:  --secret id=extra_ca,src=/path/to/ca.pem
+#                  (docker with BuildKit and buildah >= 1.24 both take this flag). It is only
+#                  mounted while pip runs and never lands in a layer.
+# See docs/deploy.md.
+
+ARG BASE_IMAGE=python:3.11-slim
+
+# ---------------------------------------------------------------------------- builder
+FROM ${BASE_IMAGE} AS builder
+
+ENV PIP_DISABLE_PIP_VERSION_CHECK=1 \
+    PIP_DEFAULT_TIMEOUT=120
+
+# pip-ca: writes a bundle = system CAs + the optional extra_ca secret and prints its path.
+RUN printf '%s\n' '#!/bin/sh' 'set -e' \
+      'sys=/etc/ssl/certs/ca-certificates.crt' \
+      '[ -s "$sys" ] || sys=$(/opt/venv/bin/python -c "from pip._vendor import certifi; print(certifi.where())")' \
+      'if [ -s /run/secrets/extra_ca ]; then cat "$sys" /run/secrets/extra_ca > /tmp/ca.pem; echo /tmp/ca.pem; else echo "$sys"; fi' \
+      > /usr/local/bin/pip-ca && chmod 0755 /usr/local/bin/pip-ca \
+ && python3 -m venv /opt/venv
+
+# Dependencies first, from pyproject.toml alone, so this layer survives source edits.
+# Wheels only: nothing is compiled in the image. No .pyc yet (see the runtime stage).
+COPY pyproject.toml /src/pyproject.toml
+RUN --mount=type=secret,id=extra_ca \
+    --mount=type=cache,target=/root/.cache/pip \
+    python3 -c 'import tomllib; print("\n".join(tomllib.load(open("/src/pyproject.toml", "rb"))["project"]["dependencies"]))' \
+      > /tmp/requirements.txt \
+ && PIP_CERT=$(pip-ca) /opt/venv/bin/pip install --no-compile --only-binary=:all: -r /tmp/requirements.txt
+
+# The project itself (non-editable, no extras); its package data brings the embedded
+# default archive (policy_store/default_archive) and the service's static files.
+# Then drop what a running service never needs: pip/setuptools, test suites, Windows DLLs.
+COPY . /src
+RUN --mount=type=secret,id=extra_ca \
+    --mount=type=cache,target=/root/.cache/pip \
+    PIP_CERT=$(pip-ca) /opt/venv/bin/pip install --no-compile --no-deps --only-binary=:all: /src \
+ && /opt/venv/bin/pip check \
+ && ! /opt/venv/bin/python -c 'import torch' 2>/dev/null \
+ && /opt/venv/bin/pip uninstall -y -q pip setuptools \
+ && cd /opt/venv/lib/python3*/site-packages \
+ && rm -rf numpy/tests numpy/*/tests onnx/backend/test/data OpenGL/DLLS
+
+# ---------------------------------------------------------------------------- runtime
+FROM ${BASE_IMAGE} AS runtime
+
+# EGL + Mesa's software rasteriser: MuJoCo renders the cell view offscreen.
+RUN apt-get update \
+ && DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends \
+      libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri \
+ && apt-get clean && rm -rf /var/lib/apt/lists/* /var/cache/apt/* /var/log/apt /var/log/dpkg.log \
+ && groupadd --system --gid 10001 apo \
+ && useradd --system --uid 10001 --gid 10001 --home-dir /var/lib/apo-morl --no-create-home \
+      --shell /usr/sbin/nologin apo \
+ && install -d -o apo -g apo -m 0750 /var/lib/apo-morl
+
+COPY --from=builder /opt/venv /opt/venv
+
+ENV PATH=/opt/venv/bin:${PATH} \
+    PYTHONUNBUFFERED=1 \
+    MUJOCO_GL=egl \
+    PYOPENGL_PLATFORM=egl \
+    APO_HTTP_HOST=0.0.0.0 \
+    APO_HTTP_PORT=8000 \
+    APO_OPCUA_HOST=0.0.0.0 \
+    APO_OPCUA_PORT=4840 \
+    APO_DATA_DIR=/var/lib/apo-morl \
+    APO_LOG_LEVEL=INFO
+
+# Byte-compile what `apo-morl serve` imports, and nothing else: pip ran with --no-compile, so the
+# rest of the venv (PyOpenGL's unused bindings, onnx's reference ops, ...) stays source only,
+# which saves ~70 MB. The venv is read-only for the service user, so this is the only chance.
+# A package that is not there (yet) is skipped; a missing module of one that is fails the build.
+ARG WARM_IMPORTS="numpy onnxruntime onnx mujoco asyncua fastapi uvicorn pydantic pydantic_settings \
+    prometheus_client gymnasium PIL.Image OpenGL.GL OpenGL.EGL typer rich ruckig multipart \
+    apo_morl.cli sim_client.env sim_client.render policy_store.store service.app service.cli"
+RUN python -c 'import importlib as i, importlib.util, sys; [i.import_module(m) for m in sys.argv[1:] if i.util.find_spec(m.split(".")[0])]' ${WARM_IMPORTS} \
+ && apo-morl --help > /dev/null
+
+ENV PYTHONDONTWRITEBYTECODE=1
+USER 10001:10001
+WORKDIR /var/lib/apo-morl
+# Server certificate, audit DB, uploaded archives: keep them across container upgrades.
+VOLUME ["/var/lib/apo-morl"]
+EXPOSE 8000 4840
+
+HEALTHCHECK --interval=15s --timeout=5s --start-period=60s --retries=3 \
+  CMD ["python", "-c", "import os, urllib.request as u; e = os.environ.get; h = e('APO_HTTP_HOST', ''); h = '127.0.0.1' if h in ('', '0.0.0.0', '::') else h; u.urlopen('http://%s:%s/readyz' % (h, e('APO_HTTP_PORT', '8000')), timeout=4)"]
+
+LABEL org.opencontainers.image.title="apo-morl" \
+      org.opencontainers.image.description="Edge controller for a UR5 sorting cell (REST + OPC UA + 20 Hz control loop)" \
+      org.opencontainers.image.licenses="Apache-2.0"
+
+ENTRYPOINT ["apo-morl", "serve"]
