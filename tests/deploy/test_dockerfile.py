@@ -1,0 +1,77 @@
+"""The Dockerfile and .dockerignore, read without building (test_container.py builds)."""
+
+from __future__ import annotations
+
+import json
+import re
+
+from tests.deploy.contract import DATA_DIR, HTTP_PORT, OPCUA_PORT, REPO
+
+DOCKERFILE = (REPO / "Dockerfile").read_text()
+# Instructions with their continuation lines joined.
+INSTRUCTIONS = [
+    " ".join(line.split())
+    for line in re.sub(r"\\\n", " ", DOCKERFILE).splitlines()
+    if line.strip() and not line.lstrip().startswith("#")
+]
+
+
+def _stages() -> list[list[str]]:
+    stages: list[list[str]] = []
+    for ins in INSTRUCTIONS:
+        if ins.startswith("FROM "):
+            stages.append([])
+        if stages:
+            stages[-1].append(ins)
+    return stages
+
+
+def test_base_image_is_a_build_arg() -> None:
+    assert INSTRUCTIONS[0] == "ARG BASE_IMAGE=python:3.11-slim"
+    froms = [i for i in INSTRUCTIONS if i.startswith("FROM ")]
+    assert froms == ["FROM ${BASE_IMAGE} AS builder", "FROM ${BASE_IMAGE} AS runtime"]
+
+
+def test_runtime_dependencies_only() -> None:
+    """`pip install` of the project without extras; nothing names torch or the [train]/[peers] extras."""
+    pip = [cmd.split("&&")[0] for i in INSTRUCTIONS for cmd in i.split("pip install")[1:]]
+    assert len(pip) == 2, pip  # the dependencies, then the project
+    assert not [c for c in pip if re.search(r"\[(train|peers|dev)|torch", c)], pip
+    assert "-r /tmp/requirements.txt" in pip[0] and "--no-deps" in pip[1] and "/src" in pip[1]
+    assert all("--only-binary=:all:" in c for c in pip)  # wheels only
+    assert '["project"]["dependencies"]' in DOCKERFILE  # requirements = the runtime list, not optional-dependencies
+    assert any("import torch" in i and "! " in i for i in INSTRUCTIONS), "the build does not check for torch"
+
+
+def test_extra_ca_is_a_build_secret_on_every_pip_step() -> None:
+    for ins in INSTRUCTIONS:
+        if "pip install" in ins:
+            assert "--mount=type=secret,id=extra_ca" in ins and "PIP_CERT=$(pip-ca)" in ins, ins
+    assert "EXTRA_CA" not in DOCKERFILE.replace("extra_ca", "")  # no build arg: the CA never lands in a layer
+
+
+def test_runtime_stage() -> None:
+    runtime = _stages()[-1]
+    text = "\n".join(runtime)
+    for pkg in ("libegl1", "libgl1", "libegl-mesa0", "libgl1-mesa-dri"):
+        assert re.search(rf"\b{pkg}\b", text), pkg
+    assert "COPY --from=builder /opt/venv /opt/venv" in runtime
+    (user,) = [i for i in runtime if i.startswith("USER ")]
+    assert user.split()[1].split(":")[0] not in ("0", "root")
+    assert f'VOLUME ["{DATA_DIR}"]' in runtime
+    assert f"EXPOSE {HTTP_PORT} {OPCUA_PORT}" in runtime
+    (health,) = [i for i in runtime if i.startswith("HEALTHCHECK ")]
+    assert "/readyz" in health
+    (entry,) = [i for i in runtime if i.startswith("ENTRYPOINT ")]
+    assert json.loads(entry.removeprefix("ENTRYPOINT ")) == ["apo-morl", "serve"]
+    env = " ".join(i for i in runtime if i.startswith("ENV "))
+    assert f"APO_DATA_DIR={DATA_DIR}" in env and "MUJOCO_GL=egl" in env
+
+
+def test_dockerignore_keeps_the_context_small() -> None:
+    lines = [ln.strip() for ln in (REPO / ".dockerignore").read_text().splitlines()]
+    rules = [ln for ln in lines if ln and not ln.startswith("#")]
+    assert rules[0] == "*", "allow-list expected"
+    allowed = {r[1:].rstrip("/") for r in rules if r.startswith("!")}
+    assert allowed == {"pyproject.toml", "README.md", "apo_morl", "sim_client", "policy_store", "service", "training"}
+    assert "**/__pycache__" in rules
