@@ -54,8 +54,8 @@ class ApoMorlConfig:
     target_noise_clip: float = 0.5
     updates_per_decision: int = 1
     """gradient steps per learner decision."""
-    learning_starts: int = 1_000
-    """decisions of uniform random actions before learning starts."""
+    learning_starts: int = 50
+    """decisions of uniform random actions before learning starts (the prior makes a long warm-up unneeded)."""
     noise_start: float = 0.2
     """Gaussian exploration noise (action units) at the start (the article's epsilon 0.2)."""
     noise_end: float = 0.01

@@ -22,7 +22,6 @@ def config_for(req: TrainRequest) -> ApoMorlConfig:
     expected = min(episodes, max(1, req.ticks // per_episode)) if req.episodes is None else episodes
     cfg.archive_every = max(2, min(20, expected // 6))
     cfg.checkpoint_every = cfg.archive_every
-    cfg.learning_starts = min(cfg.learning_starts, max(50, req.ticks // cfg.action_repeat // 8))
     if req.episodes is None and req.ticks <= 5_000:
         # Smoke budgets: exercise every code path in seconds.
         cfg.archive_preferences, cfg.archive_episodes, cfg.archive_every = 2, 1, 1
