@@ -144,6 +144,7 @@ def summarise(results: list[dict[str, Any]], reference: str = REFERENCE) -> dict
                 )
             ),
         }
+    _preference_coverage(by_algo, rows)
     tests: dict[str, dict[str, Any]] = {}
     if reference in rows:
         ref = np.array(rows[reference]["hv"])
@@ -165,6 +166,33 @@ def summarise(results: list[dict[str, Any]], reference: str = REFERENCE) -> dict
                 "apo_morl_wins": bool(ref.mean() > other.mean()),
             }
     return {"algorithms": rows, "vs_reference": tests, "reference": reference}
+
+
+def _preference_coverage(by_algo: dict[str, list[dict[str, Any]]], rows: dict[str, dict[str, Any]]) -> None:
+    """Utility w.score at the preference point nearest equal weights (what SB3 trains on) and at the others.
+
+    The regret at a point is the best utility any run of any algorithm reached there
+    minus this algorithm's. Single-policy baselines show here how they do at
+    preferences they were not trained for.
+    """
+    runs = [r for rs in by_algo.values() for r in rs]
+    if not runs or any("preferences" not in r["front"] for r in runs):
+        return
+    prefs = np.array(runs[0]["front"]["preferences"])
+    if any(not np.allclose(r["front"]["preferences"], prefs) for r in runs):
+        return  # different protocols: no common preference points
+    util = {id(r): np.sum(np.array(r["front"]["points"]) * prefs, axis=1) for r in runs}
+    best = np.max(np.stack(list(util.values())), axis=0)
+    eq = int(np.argmin(np.linalg.norm(prefs - 1.0 / prefs.shape[1], axis=1)))
+    others = np.arange(len(prefs)) != eq
+    for algo, rs in by_algo.items():
+        u = np.stack([util[id(r)] for r in rs])
+        rows[algo]["utility_equal"] = float(u[:, eq].mean())
+        rows[algo]["utility_others"] = float(u[:, others].mean())
+        rows[algo]["regret_equal"] = float((best[eq] - u[:, eq]).mean())
+        rows[algo]["regret_others"] = float((best[others] - u[:, others]).mean())
+    for row in rows.values():
+        row["equal_preference"] = prefs[eq].tolist()
 
 
 def _fmt(v: Any, digits: int = 4) -> str:
@@ -228,6 +256,25 @@ def write_tables(summary: dict[str, Any], out_dir: Path, header: dict[str, Any])
             + " | ".join(f"{r['objectives_mean'][o]:.3f} ± {r['objectives_std'][o]:.3f}" for o in OBJECTIVES)
             + " |"
         )
+    if all("utility_equal" in rows[a] for a in order):
+        eqw = ", ".join(f"{x:.2f}" for x in rows[order[0]]["equal_preference"])
+        md += [
+            "",
+            "## At the preferences a policy was not trained for",
+            "",
+            f"Utility w.score at the evaluation preference nearest equal weights ({eqw}), the one the SB3 "
+            "baselines are trained on, and over the other preference points; regret is the best utility any "
+            "run reached at a point minus this algorithm's (lower is better).",
+            "",
+            "| algorithm | utility, near-equal w | utility, other w | regret, near-equal w | regret, other w |",
+            "|---|---|---|---|---|",
+        ]
+        for a in order:
+            r = rows[a]
+            md.append(
+                f"| {a} | {r['utility_equal']:.4f} | {r['utility_others']:.4f} | {r['regret_equal']:.4f} | "
+                f"{r['regret_others']:.4f} |"
+            )
     md += [
         "",
         "## Convergence and cost",

@@ -44,3 +44,25 @@ def test_summary_reports_losses_honestly() -> None:
     assert vs["ppo"]["apo_morl_wins"] is True and vs["ppo"]["improvement_pct"] > 0
     assert vs["ppo"]["mannwhitney_p_bonferroni"] == pytest.approx(min(1.0, 2 * vs["ppo"]["mannwhitney_p"]))
     assert summary["algorithms"]["apo-morl"]["hv_cv"] > 0
+
+
+def test_preference_coverage_regret() -> None:
+    prefs = [[1 / 6] * 6, [0.5, 0.1, 0.1, 0.1, 0.1, 0.1], [0.1, 0.1, 0.1, 0.1, 0.1, 0.5]]
+    good = np.array([[0.5] * 6, [0.9, 0.5, 0.5, 0.5, 0.5, 0.5], [0.5, 0.5, 0.5, 0.5, 0.5, 0.9]])
+    single = np.array([[0.6] * 6] * 3)  # one policy, best at equal weights only
+    results = []
+    for s in range(2):
+        for algo, pts in (("apo-morl", good), ("sac", single)):
+            r = _run(algo, s, 0.1)
+            r["front"] = {"points": pts.tolist(), "preferences": prefs}
+            results.append(r)
+    rows = summarise(results)["algorithms"]
+    u = lambda p, w: float(np.dot(p, w))  # noqa: E731
+    assert rows["sac"]["utility_equal"] == pytest.approx(0.6)
+    assert rows["sac"]["regret_equal"] == pytest.approx(0.0)
+    assert rows["apo-morl"]["regret_equal"] == pytest.approx(0.1)
+    # At the skewed preferences APO-MORL's points are the best; SAC's single point loses.
+    want = np.mean([u(good[i], prefs[i]) - u(single[i], prefs[i]) for i in (1, 2)])
+    assert rows["sac"]["regret_others"] == pytest.approx(want)
+    assert rows["apo-morl"]["regret_others"] == pytest.approx(0.0)
+    assert rows["sac"]["equal_preference"] == pytest.approx([1 / 6] * 6)
