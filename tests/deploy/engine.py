@@ -11,7 +11,7 @@
 Environment: APO_CONTAINER_BASE_IMAGE (use this base instead), APO_CONTAINER_CACHE
 (debootstrap tarball and buildah's stores with their layer cache; default
 ~/.cache/apo-morl-container), APO_CONTAINER_STORAGE_DRIVER (overlay or vfs),
-APO_DEBIAN_MIRROR. Used by test_container.py and scripts/container_test.sh.
+APO_DEBIAN_MIRROR. Used by test_container.py; `python -m tests.deploy.engine` builds by hand.
 """
 
 from __future__ import annotations

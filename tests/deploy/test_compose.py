@@ -1,0 +1,78 @@
+"""deploy/docker-compose.yml: the service, Prometheus and Grafana, their ports, volumes and mounts."""
+
+from __future__ import annotations
+
+import re
+from typing import Any
+
+import pytest
+
+from tests.deploy.contract import DATA_DIR, DEPLOY, HTTP_PORT, OPCUA_PORT, REPO
+
+yaml = pytest.importorskip("yaml")
+
+COMPOSE = DEPLOY / "docker-compose.yml"
+SECRETS = ("APO_API_KEY_VIEWER", "APO_API_KEY_OPERATOR", "APO_API_KEY_ADMIN", "APO_OPCUA_USERS")
+
+
+@pytest.fixture(scope="module")
+def compose() -> dict[str, Any]:
+    return dict(yaml.safe_load(COMPOSE.read_text()))
+
+
+def _bind_sources(service: dict[str, Any]) -> dict[str, str]:
+    """container path -> host path of the relative bind mounts."""
+    out = {}
+    for v in service.get("volumes", []):
+        src, dst = v.split(":")[:2]
+        if src.startswith("."):
+            out[dst] = src
+    return out
+
+
+def test_services(compose: dict[str, Any]) -> None:
+    assert set(compose["services"]) == {"apo-morl", "prometheus", "grafana"}
+
+
+def test_service_build_ports_and_data_volume(compose: dict[str, Any]) -> None:
+    svc = compose["services"]["apo-morl"]
+    context = (DEPLOY / svc["build"]["context"]).resolve()
+    assert context == REPO and (context / svc["build"]["dockerfile"]).is_file()
+    assert f"{HTTP_PORT}:{HTTP_PORT}" in svc["ports"] and f"{OPCUA_PORT}:{OPCUA_PORT}" in svc["ports"]
+    named = [v.split(":") for v in svc["volumes"] if not v.startswith(".")]
+    assert [vol for vol, path in named if path == DATA_DIR] == ["apo-data"]
+    assert "apo-data" in compose["volumes"]
+    assert svc["environment"]["APO_DATA_DIR"] == DATA_DIR
+    assert svc["hostname"], "the OPC UA certificate names the hostname: it must not change per container"
+
+
+def test_secrets_have_no_defaults(compose: dict[str, Any]) -> None:
+    """Secrets must come from deploy/.env: compose stops with a message when one is unset."""
+    env = compose["services"]["apo-morl"]["environment"]
+    for name in SECRETS:
+        assert re.fullmatch(rf"\$\{{{name}:\?[^}}]+\}}", env[name]), f"{name}: {env[name]!r}"
+    example = (DEPLOY / "env.example").read_text()
+    for name in SECRETS:
+        assert re.search(rf"^{name}=.*CHANGE_ME", example, re.M), f"env.example: {name} without a placeholder"
+    assert ".env" in (DEPLOY / ".gitignore").read_text().split()
+
+
+def test_prometheus_mounts_its_config(compose: dict[str, Any]) -> None:
+    prom = compose["services"]["prometheus"]
+    mounts = _bind_sources(prom)
+    conf_dir = DEPLOY / mounts["/etc/prometheus"]
+    assert (conf_dir / "prometheus.yml").is_file() and (conf_dir / "alerts.yml").is_file()
+    assert "--config.file=/etc/prometheus/prometheus.yml" in prom["command"]
+    assert any(v.startswith("prometheus-data:") for v in prom["volumes"]) and "prometheus-data" in compose["volumes"]
+    assert "9090:9090" in prom["ports"]
+
+
+def test_grafana_mounts_provisioning_and_dashboards(compose: dict[str, Any]) -> None:
+    graf = compose["services"]["grafana"]
+    mounts = _bind_sources(graf)
+    prov = DEPLOY / mounts["/etc/grafana/provisioning"]
+    assert (prov / "datasources").is_dir() and (prov / "dashboards").is_dir()
+    dashboards = DEPLOY / mounts["/var/lib/grafana/dashboards"]
+    assert list(dashboards.glob("*.json"))
+    assert graf["environment"]["GF_SECURITY_ADMIN_PASSWORD"].startswith("${GRAFANA_ADMIN_PASSWORD:?")
+    assert "3000:3000" in graf["ports"] and "grafana-data" in compose["volumes"]
