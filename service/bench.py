@@ -196,7 +196,7 @@ def inference_bench(archive: Path, calls: int) -> dict[str, Any]:
         result["torch_eager"] = {"skipped": "torch is not installed (the runtime image has none)"}
         return result
     torch.set_num_threads(1)
-    tsteps = [(op, None if c is None else torch.as_tensor(np.asarray(c, dtype=np.float32))) for op, c in steps]
+    tsteps = [(op, None if c is None else torch.tensor(np.array(c, dtype=np.float32))) for op, c in steps]
     tx = torch.as_tensor(x)
 
     def tf() -> None:
