@@ -13,6 +13,7 @@ from fastapi.routing import APIRoute
 
 from policy_store import PolicyStore
 from service.api.routes import api, health
+from service.api.ui import ui
 from service.audit import AuditLog
 from service.metrics import Metrics
 from service.opcua_server import OpcUaServer
@@ -85,6 +86,7 @@ def create_app(settings: Settings) -> FastAPI:
     )
     app.include_router(health)
     app.include_router(api)
+    app.include_router(ui)  # the operator page; its lifespan runs the cell renderer inside the app's
 
     @app.middleware("http")
     async def http_latency(request: Request, call_next: Callable[[Request], Awaitable[Response]]) -> Response:
