@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import signal
+import sys
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -48,6 +49,9 @@ def serve(
         timeout_graceful_shutdown=5,
     )
     server = uvicorn.Server(config)
+    # The tick runs on a worker thread while the loop waits; a 1 ms GIL switch
+    # interval (default 5 ms) lets the waking loop thread take the GIL sooner.
+    sys.setswitchinterval(0.001)
     # uvicorn shuts down gracefully on SIGTERM, then re-raises it to the handler it
     # found. A no-op handler here makes a completed graceful stop exit with 0.
     signal.signal(signal.SIGTERM, lambda *_: None)
