@@ -10,7 +10,8 @@
 
 Environment: APO_CONTAINER_BASE_IMAGE (use this base instead), APO_CONTAINER_CACHE
 (debootstrap tarball and buildah's stores with their layer cache; default
-~/.cache/apo-morl-container), APO_CONTAINER_STORAGE_DRIVER (overlay or vfs),
+~/.cache/apo-morl-container), APO_CONTAINER_STORE_MAX_GB (emptied beyond, 15),
+APO_CONTAINER_STORAGE_DRIVER (overlay or vfs),
 APO_DEBIAN_MIRROR. Used by test_container.py; `python -m tests.deploy.engine` builds by hand.
 """
 
@@ -140,6 +141,21 @@ def find_engine() -> Engine | None:
 def image_exists(engine: Engine, ref: str) -> bool:
     args = ("image", "inspect", ref) if engine.kind == "docker" else ("inspect", "--type", "image", ref)
     return engine.run(*args, check=False).returncode == 0
+
+
+def trim_store(engine: Engine, max_gb: float | None = None) -> bool:
+    """Empty buildah's store once it passes max_gb (APO_CONTAINER_STORE_MAX_GB, 15): every source edit
+    leaves its old layers behind as build cache. True when it was emptied (the base tarball stays)."""
+    if engine.kind != "buildah":
+        return False
+    limit = max_gb if max_gb is not None else float(os.environ.get("APO_CONTAINER_STORE_MAX_GB", "15"))
+    store = CACHE / f"storage-{engine.storage_driver}"
+    du = subprocess.run(["du", "-sb", str(store)], capture_output=True, text=True, timeout=300, check=False)
+    if du.returncode != 0 or int(du.stdout.split()[0]) <= limit * 1e9:
+        return False
+    engine.run("rm", "--all", check=False, timeout=600)
+    engine.run("rmi", "--all", "--force", check=False, timeout=1800)
+    return True
 
 
 # ----------------------------------------------------------------------------- base image
@@ -394,6 +410,7 @@ def main() -> None:
     engine = find_engine()
     if engine is None:
         sys.exit("no container builder: neither a docker engine (docker info) nor buildah")
+    trim_store(engine)
     t0 = time.monotonic()
     base = base_image(engine, sys.stderr)
     print(f"engine: {engine.describe()}\nbase image: {base} ({time.monotonic() - t0:.0f} s)", flush=True)

@@ -50,6 +50,8 @@ def image(engine: ce.Engine, request: pytest.FixtureRequest, tmp_path_factory: p
     log_path = tmp_path_factory.mktemp("container") / "build.log"
     with log_path.open("w") as log:
         try:
+            if ce.trim_store(engine):
+                _report(request, "emptied the oversized build store; building from the cached base tarball")
             t0 = time.monotonic()
             base = ce.base_image(engine, log)
             base_s = time.monotonic() - t0
