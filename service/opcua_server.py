@@ -241,7 +241,7 @@ class OpcUaServer:
         pki = self.settings.data_dir / "pki"
         pki.mkdir(parents=True, exist_ok=True)
         key, cert = pki / "server_key.pem", pki / "server_cert.der"
-        host = socket.gethostname()
+        host = self.settings.opcua_hostname or socket.gethostname()
         await cert_gen.setup_self_signed_certificate(
             key,
             cert,

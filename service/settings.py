@@ -44,6 +44,10 @@ class Settings(BaseSettings):
     http_port: int = Field(8000, ge=0, le=65535)
     opcua_host: str = "0.0.0.0"
     opcua_port: int = Field(4840, ge=0, le=65535)
+    opcua_hostname: str | None = None
+    """host name in the OPC UA server certificate and endpoint URLs; default: this machine's.
+    Set it in containers, whose host name changes with every start (asyncua renews a
+    certificate whose host name no longer matches)."""
     archive: Path | None = None
     """policy archive directory; default: the embedded one in policy_store/default_archive."""
     data_dir: Path = Path("data")

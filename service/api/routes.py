@@ -312,7 +312,12 @@ def _extract(data: bytes, target: Path) -> Path:
                     _safe(mem.name)
                     if not (mem.isfile() or mem.isdir()):
                         raise ValueError(f"archive member {mem.name!r} is not a plain file")
-                tf.extractall(target, members=members, filter="data")
+                # Members are already checked above; the "data" filter adds a second guard
+                # where this Python has it (3.11.4+; Debian bookworm ships 3.11.2).
+                if hasattr(tarfile, "data_filter"):
+                    tf.extractall(target, members=members, filter="data")
+                else:
+                    tf.extractall(target, members=members)  # members validated above
         except tarfile.TarError as exc:
             raise ValueError(f"not a .tar(.gz) or .zip archive: {exc}") from exc
     manifests = sorted(target.rglob("manifest.json"), key=lambda p: len(p.parts))
