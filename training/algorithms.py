@@ -43,6 +43,12 @@ def _apo_morl(req: TrainRequest) -> Trained:
     return train(req)
 
 
+def _apo_morl_utility(req: TrainRequest) -> Trained:
+    from training.baselines.apo import reuse_with_utility
+
+    return reuse_with_utility(req)
+
+
 def _scripted(req: TrainRequest) -> Trained:
     from training.baselines.scripted import train
 
@@ -78,6 +84,7 @@ def _peer(name: str) -> Callable[[TrainRequest], Trained]:
 
 ALGORITHMS: dict[str, Callable[[TrainRequest], Trained]] = {
     "apo-morl": _apo_morl,
+    "apo-morl-utility": _apo_morl_utility,
     "scripted": _scripted,
     "ppo": _sb3("ppo"),
     "ddpg": _sb3("ddpg"),
@@ -88,5 +95,7 @@ ALGORITHMS: dict[str, Callable[[TrainRequest], Trained]] = {
     "capql": _peer("capql"),
     "gpi-ls": _peer("gpi-ls"),
 }
+#: Algorithms that reuse another's finished run (so they run after it).
+DEPENDS: dict[str, str] = {"apo-morl-utility": "apo-morl"}
 #: The ones that need the optional `peers` extra (morl-baselines).
 PEERS = ("capql", "gpi-ls")

@@ -16,7 +16,19 @@ console = Console()
 if not console.is_terminal:
     console = Console(width=160)
 
-ALGO_NAMES = ("apo-morl", "scripted", "ppo", "ddpg", "sac", "nsga2", "spea2", "moead", "capql", "gpi-ls")
+ALGO_NAMES = (
+    "apo-morl",
+    "apo-morl-utility",
+    "scripted",
+    "ppo",
+    "ddpg",
+    "sac",
+    "nsga2",
+    "spea2",
+    "moead",
+    "capql",
+    "gpi-ls",
+)
 
 
 def _need_train_extra() -> None:

@@ -24,6 +24,7 @@ import numpy as np
 from scipy import stats
 
 from sim_client.layout import OBJECTIVES
+from training.algorithms import DEPENDS
 from training.runs import run_one
 
 log = logging.getLogger(__name__)
@@ -54,6 +55,8 @@ def run_all(
     todo = [(a, s) for s in seeds for a in algorithms if not raw_path(out_dir, a, s).exists()]
     if not todo:
         return
+    # Algorithms that reuse another's run go last, once what they reuse has finished.
+    todo.sort(key=lambda t: t[0] in DEPENDS)
     from tqdm import tqdm
 
     bar = tqdm(total=len(todo), desc=f"compare ({budget})", unit="run", disable=not progress)
@@ -62,20 +65,23 @@ def run_all(
 
         ray.init(address=ray_address, ignore_reinit_error=True, include_dashboard=False, log_to_driver=False)
         remote = ray.remote(num_cpus=1)(_task)
-        pending = [remote.remote(a, s, budget, str(out_dir)) for a, s in todo]
-        while pending:
-            done, pending = ray.wait(pending, num_returns=1)
-            for ref in done:
-                bar.set_postfix_str(ray.get(ref))
-                bar.update(1)
+        for phase in (False, True):
+            pending = [remote.remote(a, s, budget, str(out_dir)) for a, s in todo if (a in DEPENDS) == phase]
+            while pending:
+                done, pending = ray.wait(pending, num_returns=1)
+                for ref in done:
+                    bar.set_postfix_str(ray.get(ref))
+                    bar.update(1)
         ray.shutdown()
     else:
         ctx = mp.get_context("spawn")
         with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
-            futures = [pool.submit(_task, a, s, budget, str(out_dir)) for a, s in todo]
-            for fut in as_completed(futures):
-                bar.set_postfix_str(fut.result())
-                bar.update(1)
+            for phase in (False, True):
+                batch = [(a, s) for a, s in todo if (a in DEPENDS) == phase]
+                futures = [pool.submit(_task, a, s, budget, str(out_dir)) for a, s in batch]
+                for fut in as_completed(futures):
+                    bar.set_postfix_str(fut.result())
+                    bar.update(1)
     bar.close()
 
 

@@ -47,6 +47,43 @@ def test_algo_smoke_budget(algo: str, tmp_path: Path) -> None:
     assert len(result["points"]) == 3
     if algo != "scripted":
         assert result["ticks"] > 0
+    if algo == "apo-morl":
+        # The utility rule reuses this run: same training, another deployment.
+        res = _train("apo-morl-utility", out)
+        assert res.returncode == 0, res.stderr[-4000:]
+        util = json.loads((out / "evaluation.json").read_text())
+        assert util["ticks"] == result["ticks"]
+        assert len(util["points"]) == 3
+
+
+def _train(algo: str, out: Path) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "apo_morl",
+            "train",
+            "--algo",
+            algo,
+            "--seed",
+            "0",
+            "--budget",
+            "smoke",
+            "--out",
+            str(out),
+            "--no-progress",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=900,
+        check=False,
+    )
+
+
+def test_utility_rule_needs_a_finished_run(tmp_path: Path) -> None:
+    res = _train("apo-morl-utility", tmp_path / "empty")
+    assert res.returncode != 0
+    assert "train apo-morl first" in res.stderr + res.stdout
 
 
 def test_unknown_algo_is_refused(tmp_path: Path) -> None:

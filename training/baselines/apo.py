@@ -1,6 +1,10 @@
-"""APO-MORL behind the common interface: deploy the archive entry nearest to the request."""
+"""APO-MORL behind the common interface: deploy an archive entry by the nearest or the utility rule."""
 
 from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 import torch
@@ -34,26 +38,68 @@ def train(req: TrainRequest) -> Trained:
     if trainer.checkpoint_path.exists():
         trainer.load_checkpoint()
     summary = trainer.run(progress=req.progress)
-    entries = trainer.state.archive.entries
-    snapshots = trainer.state.snapshots
-    weights = np.array([e.weights for e in entries])
-    policies: dict[int, TorchPolicy] = {}
-    for sid, sd in snapshots.items():
-        actor = Actor(cfg.actor_hidden)
-        actor.load_state_dict({k: torch.as_tensor(v) for k, v in sd.items()})
-        policies[sid] = TorchPolicy(actor)
-
-    def deploy(w: NDArray[np.float64]) -> Deployment:
-        # The article's rule: the entry whose conditioning weights are nearest.
-        i = int(np.argmin(np.sum((weights - w) ** 2, axis=1)))
-        e = entries[i]
-        return Deployment(policies[e.snapshot], f"entry{i}-s{e.snapshot}", e.weights)
-
+    entries = trainer.state.archive.to_dict()
+    deploy = make_deploy(entries, trainer.state.snapshots, cfg.actor_hidden, "nearest")
     return Trained(
         deploy,
         summary["ticks"],
         summary["wall_s"],
         summary["hv_curve"],
-        {"archive_size": len(entries), "episodes": summary["episodes"]},
+        {"archive_size": len(entries), "episodes": summary["episodes"], "selection": "nearest"},
         n_policies=len(entries),
+    )
+
+
+def make_deploy(
+    entries: list[dict[str, Any]],
+    snapshots: dict[int, dict[str, torch.Tensor]],
+    hidden: tuple[int, ...],
+    rule: str,
+) -> Callable[[NDArray[np.float64]], Deployment]:
+    """The policy store's two selection rules over an archive.
+
+    nearest: the entry whose conditioning weights are nearest to w (the article's rule);
+    utility: the entry with the highest measured w . objectives (on the archive seeds).
+    """
+    weights = np.array([e["weights"] for e in entries])
+    means = np.array([e["mean"] for e in entries])
+    policies: dict[int, TorchPolicy] = {}
+    for sid, sd in snapshots.items():
+        actor = Actor(tuple(hidden))
+        actor.load_state_dict({k: torch.as_tensor(v) for k, v in sd.items()})
+        policies[int(sid)] = TorchPolicy(actor)
+
+    def deploy(w: NDArray[np.float64]) -> Deployment:
+        scores = -np.sum((weights - w) ** 2, axis=1) if rule == "nearest" else means @ w
+        i = int(np.argmax(scores))
+        e = entries[i]
+        return Deployment(policies[int(e["snapshot"])], f"entry{i}-s{e['snapshot']}", np.asarray(e["weights"]))
+
+    return deploy
+
+
+def reuse_with_utility(req: TrainRequest) -> Trained:
+    """APO-MORL's finished run for this seed, deployed with the utility rule instead (no training)."""
+    candidates = [req.out_dir, req.out_dir.parent.parent / "apo-morl" / f"seed{req.seed}"]
+    run_dir = next((d for d in candidates if (d / "run.json").exists() and (d / "snapshots.pt").exists()), None)
+    if run_dir is None:
+        raise RuntimeError(
+            f"apo-morl-utility reuses a finished apo-morl run; none for seed {req.seed} in "
+            f"{' or '.join(str(c) for c in candidates)}: train apo-morl first"
+        )
+    run = json.loads((run_dir / "run.json").read_text())
+    snapshots = torch.load(run_dir / "snapshots.pt", weights_only=True)
+    deploy = make_deploy(run["archive"], snapshots, tuple(run["config"]["actor_hidden"]), "utility")
+    return Trained(
+        deploy,
+        int(run["ticks"]),
+        float(run["wall_s"]),
+        run["hv_curve"],
+        {
+            "archive_size": len(run["archive"]),
+            "episodes": run["episodes"],
+            "selection": "utility",
+            "reused_run": str(run_dir),
+        },
+        n_policies=len(run["archive"]),
     )
