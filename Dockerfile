@@ -21,8 +21,12 @@ FROM ${BASE_IMAGE} AS builder
 ENV PIP_DISABLE_PIP_VERSION_CHECK=1 \
     PIP_DEFAULT_TIMEOUT=120
 
+# binutils: `strip` for the wheels' shared libraries below (the builder only; not in the image).
 # pip-ca: writes a bundle = system CAs + the optional extra_ca secret and prints its path.
-RUN printf '%s\n' '#!/bin/sh' 'set -e' \
+RUN apt-get update \
+ && DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends binutils \
+ && rm -rf /var/lib/apt/lists/* \
+ && printf '%s\n' '#!/bin/sh' 'set -e' \
       'sys=/etc/ssl/certs/ca-certificates.crt' \
       '[ -s "$sys" ] || sys=$(/opt/venv/bin/python -c "from pip._vendor import certifi; print(certifi.where())")' \
       'if [ -s /run/secrets/extra_ca ]; then cat "$sys" /run/secrets/extra_ca > /tmp/ca.pem; echo /tmp/ca.pem; else echo "$sys"; fi' \
@@ -40,25 +44,51 @@ RUN --mount=type=secret,id=extra_ca \
 
 # The project itself (non-editable, no extras); its package data brings the embedded
 # default archive (policy_store/default_archive) and the service's static files.
-# Then drop what a running service never needs: pip/setuptools, test suites, Windows DLLs.
+# Then drop what a running service never needs (docs/deploy.md has what each saves):
+# - pip, setuptools; MuJoCo's interactive viewers: mujoco-studio (+ its web build) and glfw,
+#   `mujoco.viewer` with its _simulate module (the service renders offscreen with EGL only);
+# - ONNX Runtime's C-API library capi/libonnxruntime.so.*: the Python binding
+#   (onnxruntime_pybind11_state) is self-contained and never loads it; it is there for C
+#   consumers such as onnxruntime-genai. Also its transformers/quantization/tools scripts;
+# - test suites and test data, MuJoCo's docs, headers and sample models, ruckig's C++ headers
+#   and static library, type stubs and C sources, PyOpenGL's Windows DLLs;
+# - debug symbols: strip --strip-unneeded on the shared libraries (keeps the dynamic symbols),
+#   except the ones auditwheel vendored into *.libs/: patchelf rewrote those, and strip then
+#   leaves numpy's OpenBLAS and libgfortran unloadable ("ELF load command address/offset not
+#   page-aligned"). Every library must still load (dlopen) afterwards, or the build fails.
 COPY . /src
 RUN --mount=type=secret,id=extra_ca \
     --mount=type=cache,target=/root/.cache/pip \
     PIP_CERT=$(pip-ca) /opt/venv/bin/pip install --no-compile --no-deps --only-binary=:all: /src \
  && /opt/venv/bin/pip check \
  && ! /opt/venv/bin/python -c 'import torch' 2>/dev/null \
- && /opt/venv/bin/pip uninstall -y -q pip setuptools \
+ && /opt/venv/bin/pip uninstall -y -q mujoco-studio mujoco-studio-wasm glfw pip setuptools \
  && cd /opt/venv/lib/python3*/site-packages \
- && rm -rf numpy/tests numpy/*/tests onnx/backend/test/data OpenGL/DLLS
+ && rm -rf numpy/tests numpy/*/tests onnx/backend/test OpenGL/DLLS aiosqlite/tests certifi/tests \
+      google/protobuf/testdata \
+      mujoco/viewer.py mujoco/_simulate.* mujoco/*_test.py mujoco/doc mujoco/include mujoco/testdata \
+      mujoco/sysid mujoco/introspect \
+      onnxruntime/capi/libonnxruntime.so.* onnxruntime/transformers onnxruntime/quantization \
+      onnxruntime/tools onnxruntime/datasets \
+      include/ruckig lib64/cmake/ruckig lib64/libruckig.a \
+ && { rmdir -p include lib64/cmake 2>/dev/null || true; } \
+ && find . \( -name '*.pyi' -o -name '*.h' -o -name '*.hpp' -o -name '*.c' -o -name '*.cpp' -o -name '*.pxd' \
+      -o -name '*.pyx' \) -type f -delete \
+ && find /opt/venv -name '*.so*' -type f -not -path '*.libs/*' -exec strip --strip-unneeded {} + \
+ && /opt/venv/bin/python -c 'import ctypes, pathlib, sys; [ctypes.CDLL(str(p)) for p in pathlib.Path(sys.argv[1]).rglob("*.so*") if p.is_file()]' /opt/venv
 
 # ---------------------------------------------------------------------------- runtime
 FROM ${BASE_IMAGE} AS runtime
 
-# EGL + Mesa's software rasteriser: MuJoCo renders the cell view offscreen.
+# EGL + Mesa's software rasteriser (llvmpipe): MuJoCo renders the cell view offscreen.
+# libopengl0 is GLVND's libOpenGL.so.0, which PyOpenGL's EGL platform loads for the GL entry
+# points; libgl1 (libGL = GLX + GL) would add GLX and the X extensions it needs, unused with EGL.
 RUN apt-get update \
  && DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends \
-      libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri \
- && apt-get clean && rm -rf /var/lib/apt/lists/* /var/cache/apt/* /var/log/apt /var/log/dpkg.log \
+      libegl1 libopengl0 libegl-mesa0 libgl1-mesa-dri \
+ && apt-get clean \
+ && rm -rf /var/lib/apt/lists/* /var/cache/apt/* /var/log/apt /var/log/dpkg.log \
+      /var/cache/debconf/*-old /var/lib/dpkg/*-old \
  && groupadd --system --gid 10001 apo \
  && useradd --system --uid 10001 --gid 10001 --home-dir /var/lib/apo-morl --no-create-home \
       --shell /usr/sbin/nologin apo \

@@ -1,4 +1,5 @@
-"""Build the service image and run it: readiness, priorities over REST, an OPC UA read, no torch inside.
+"""Build the service image and run it: readiness, priorities over REST, the cell view, an OPC UA read, the
+latency benchmark, no torch inside, the size budget.
 
 Skipped only when the machine has no builder at all (no answering docker engine, no
 buildah); see tests/deploy/engine.py for how each is driven. A first build here takes
@@ -13,6 +14,7 @@ import contextlib
 import json
 import math
 import os
+import re
 import socket
 import time
 from collections.abc import Iterator, Sequence
@@ -86,6 +88,13 @@ def test_image_config(engine: ce.Engine, image: str) -> None:
     assert env["MUJOCO_GL"] == "egl"
 
 
+def test_image_size(engine: ce.Engine, image: str) -> None:
+    """The issue's budget: at most 600 MB uncompressed (APO_CONTAINER_MAX_MB overrides, e.g. for another base)."""
+    limit = float(os.environ.get("APO_CONTAINER_MAX_MB", "600"))
+    size = ce.image_size(engine, image) / 1e6
+    assert size <= limit, f"image is {size:.0f} MB uncompressed, budget {limit:.0f} MB (docs/deploy.md, The image)"
+
+
 def test_no_torch_and_no_training_extras(engine: ce.Engine, image: str) -> None:
     rc, out = ce.run_once(engine, ["python", "-c", "import torch"])
     assert rc != 0 and "No module named 'torch'" in out, out
@@ -122,6 +131,18 @@ def test_offscreen_render_with_egl(engine: ce.Engine, image: str) -> None:
     rc, out = ce.run_once(engine, ["apo-morl", "sim", "render", "--out", "/tmp/cell.png"], timeout=300)
     assert rc == 0, out
     assert "MUJOCO_GL=egl" in out
+
+
+def test_bench_latency(engine: ce.Engine, image: str) -> None:
+    """`apo-morl bench latency` starts its own service in the container; ONNX Runtime and the numpy floor (onnx)."""
+    cmd = ["apo-morl", "bench", "latency", "--duration", "4", "--warmup", "2", "--json", "/tmp/bench.json"]
+    rc, out = ce.run_once(engine, cmd, timeout=600)
+    assert rc == 0, out
+    rows = ("inference, ONNX Runtime", "inference, numpy forward", "tick lateness", "switch, REST", "switch, OPC UA")
+    for row in rows:
+        line = next((ln for ln in out.splitlines() if ln.startswith(row)), "")
+        assert re.search(r"\s\d+\s+\d+\.\d+", line), f"no numbers for {row!r}:\n{out}"
+    assert "REST errors 0" in out, out
 
 
 # ----------------------------------------------------------------------------- service
@@ -237,6 +258,15 @@ def test_service_in_container(service: tuple[ce.Container, str, str]) -> None:
     status = httpx.get(f"{base}/api/v1/status", headers=auth, timeout=10)
     assert status.status_code == 200, status.text
     assert _weights_in(status.json(), want), f"status does not show the weights {want}: {status.text[:2000]}"
+
+    # The operator page's cell view: MuJoCo on EGL (llvmpipe) in the render process, as a JPEG over REST.
+    # The first frame waits for that process to import MuJoCo and make its context at SCHED_IDLE.
+    viewer = {"Authorization": f"Bearer {KEYS['viewer']}"}
+    deadline = time.monotonic() + 120
+    while (cell := httpx.get(f"{base}/api/v1/cell.jpg", headers=viewer, timeout=30)).status_code == 503:
+        assert time.monotonic() < deadline, f"no cell view: {cell.text}\n{ce._tail(ctr.logs(), 40)}"
+    assert cell.status_code == 200, cell.text
+    assert cell.headers["content-type"] == "image/jpeg" and cell.content[:3] == b"\xff\xd8\xff", cell.headers
 
     metrics = httpx.get(f"{base}/metrics", timeout=10).text
     for name in ("apo_ticks_total", "apo_tick_lateness_seconds_bucket", "apo_switches_total", "apo_fallback_active"):

@@ -53,8 +53,10 @@ def test_extra_ca_is_a_build_secret_on_every_pip_step() -> None:
 def test_runtime_stage() -> None:
     runtime = _stages()[-1]
     text = "\n".join(runtime)
-    for pkg in ("libegl1", "libgl1", "libegl-mesa0", "libgl1-mesa-dri"):
+    # EGL with Mesa's llvmpipe; libOpenGL (GLVND) for the GL entry points, not libGL (GLX).
+    for pkg in ("libegl1", "libopengl0", "libegl-mesa0", "libgl1-mesa-dri"):
         assert re.search(rf"\b{pkg}\b", text), pkg
+    assert not re.search(r"\blibgl1\b(?!-mesa-dri)", text), "libgl1 (GLX) is not needed for EGL"
     assert "COPY --from=builder /opt/venv /opt/venv" in runtime
     (user,) = [i for i in runtime if i.startswith("USER ")]
     assert user.split()[1].split(":")[0] not in ("0", "root")
