@@ -33,14 +33,19 @@ RUN apt-get update \
       > /usr/local/bin/pip-ca && chmod 0755 /usr/local/bin/pip-ca \
  && python3 -m venv /opt/venv
 
-# Dependencies first, from pyproject.toml alone, so this layer survives source edits.
+# Dependencies first, from pyproject.toml and the pins alone, so this layer survives source edits.
+# deploy/constraints-runtime.txt pins every runtime dependency (and theirs) to the versions of the
+# development venv the tests ran against, so two builds of one commit install the same packages
+# (regenerate: .venv/bin/python -m tests.deploy.constraints > deploy/constraints-runtime.txt).
 # Wheels only: nothing is compiled in the image. No .pyc yet (see the runtime stage).
 COPY pyproject.toml /src/pyproject.toml
+COPY deploy/constraints-runtime.txt /src/deploy/constraints-runtime.txt
 RUN --mount=type=secret,id=extra_ca \
     --mount=type=cache,target=/root/.cache/pip \
     python3 -c 'import tomllib; print("\n".join(tomllib.load(open("/src/pyproject.toml", "rb"))["project"]["dependencies"]))' \
       > /tmp/requirements.txt \
- && PIP_CERT=$(pip-ca) /opt/venv/bin/pip install --no-compile --only-binary=:all: -r /tmp/requirements.txt
+ && PIP_CERT=$(pip-ca) /opt/venv/bin/pip install --no-compile --only-binary=:all: \
+      -c /src/deploy/constraints-runtime.txt -r /tmp/requirements.txt
 
 # The project itself (non-editable, no extras); its package data brings the embedded
 # default archive (policy_store/default_archive) and the service's static files.

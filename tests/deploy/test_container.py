@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from packaging.utils import canonicalize_name
 
 from tests.deploy import engine as ce
 
@@ -30,6 +31,8 @@ pytestmark = [pytest.mark.container, pytest.mark.timeout(3600)]
 KEYS = {"viewer": "test-viewer-key-7f3a", "operator": "test-operator-key-91c2", "admin": "test-admin-key-4d8e"}
 NAMESPACE = "urn:apo-morl:sorting-cell"
 READY_TIMEOUT = 180.0
+#: Installed with mujoco, removed by the Dockerfile (the interactive viewers).
+UNINSTALLED = {"mujoco-studio", "mujoco-studio-wasm", "glfw"}
 
 
 def _report(request: pytest.FixtureRequest, line: str) -> None:
@@ -108,6 +111,24 @@ def test_no_torch_and_no_training_extras(engine: ce.Engine, image: str) -> None:
     extras = {"torch", "stable-baselines3", "mo-gymnasium", "pymoo", "ray", "morl-baselines", "scipy", "matplotlib"}
     assert not installed & extras, f"training extras in the runtime image: {sorted(installed & extras)}"
     assert {"apo-morl", "onnxruntime", "mujoco", "asyncua", "fastapi"} <= installed
+
+
+def test_installed_versions_are_the_pins(engine: ce.Engine, image: str) -> None:
+    """pip installed exactly deploy/constraints-runtime.txt (less what the Dockerfile uninstalls)."""
+    from tests.deploy.constraints import read
+
+    probe = (
+        "import importlib.metadata as m, json; "
+        "print(json.dumps({d.metadata['Name']: d.version for d in m.distributions()}))"
+    )
+    rc, out = ce.run_once(engine, ["python", "-c", probe])
+    assert rc == 0, out
+    raw = json.loads(next(line for line in out.splitlines() if line.startswith("{")))
+    installed = {canonicalize_name(k): v for k, v in raw.items()}
+    installed.pop("apo-morl")
+    pins = read()
+    assert {n: v for n, v in installed.items() if pins.get(n) != v} == {}, "installed but not at the pinned version"
+    assert set(pins) - set(installed) <= UNINSTALLED, sorted(set(pins) - set(installed) - UNINSTALLED)
 
 
 def test_embedded_default_archive(engine: ce.Engine, image: str) -> None:

@@ -38,6 +38,7 @@ def test_runtime_dependencies_only() -> None:
     assert len(pip) == 2, pip  # the dependencies, then the project
     assert not [c for c in pip if re.search(r"\[(train|peers|dev)|torch", c)], pip
     assert "-r /tmp/requirements.txt" in pip[0] and "--no-deps" in pip[1] and "/src" in pip[1]
+    assert "-c /src/deploy/constraints-runtime.txt" in pip[0], "the dependencies are not installed with the pins"
     assert all("--only-binary=:all:" in c for c in pip)  # wheels only
     assert '["project"]["dependencies"]' in DOCKERFILE  # requirements = the runtime list, not optional-dependencies
     assert any("import torch" in i and "! " in i for i in INSTRUCTIONS), "the build does not check for torch"
@@ -75,5 +76,21 @@ def test_dockerignore_keeps_the_context_small() -> None:
     rules = [ln for ln in lines if ln and not ln.startswith("#")]
     assert rules[0] == "*", "allow-list expected"
     allowed = {r[1:].rstrip("/") for r in rules if r.startswith("!")}
-    assert allowed == {"pyproject.toml", "README.md", "apo_morl", "sim_client", "policy_store", "service", "training"}
+    assert allowed == {
+        "pyproject.toml",
+        "README.md",
+        "deploy/constraints-runtime.txt",
+        "apo_morl",
+        "sim_client",
+        "policy_store",
+        "service",
+        "training",
+    }
     assert "**/__pycache__" in rules
+
+
+def test_constraints_are_copied_before_the_dependency_install() -> None:
+    builder = _stages()[0]
+    copy = builder.index("COPY deploy/constraints-runtime.txt /src/deploy/constraints-runtime.txt")
+    install = next(i for i, ins in enumerate(builder) if "-r /tmp/requirements.txt" in ins)
+    assert copy < install < builder.index("COPY . /src"), "the pins must be in the cached dependency layer"
