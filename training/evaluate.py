@@ -121,6 +121,22 @@ class Deployment(NamedTuple):
     policy: Policy
     label: str
     obs_weights: NDArray[np.float64] | None = None  # weights written into the observation (default: requested)
+    # The policy's action ignores the weights in its observation (a fixed action).
+    weight_blind: bool = False
+
+
+def _memo_key(d: Deployment) -> object:
+    """Deployments that must score the same: the same policy seeing the same observations.
+
+    The cell is deterministic for a given seed, so a fixed-action policy, or an
+    archive entry served at its own conditioning weights, is evaluated once and
+    reused for every preference point that deploys it.
+    """
+    if d.weight_blind:
+        return d.label
+    if d.obs_weights is not None:
+        return (d.label, np.asarray(d.obs_weights, dtype=np.float64).tobytes())
+    return None
 
 
 class FrontResult(NamedTuple):
@@ -143,9 +159,17 @@ def evaluate_front(
     cell = Cell(config)
     prefs = protocol.preferences()
     points, cis, kpis, labels = [], [], [], []
+    done: dict[object, Estimate] = {}
     for i, w in enumerate(prefs):
-        policy, label, obs_w = choose(w)
-        est = evaluate(policy, w if obs_w is None else obs_w, protocol.episode_seeds(), cell)
+        dep = choose(w)
+        key = _memo_key(dep)
+        est = done.get(key) if key is not None else None
+        if est is None:
+            obs_w = w if dep.obs_weights is None else dep.obs_weights
+            est = evaluate(dep.policy, obs_w, protocol.episode_seeds(), cell)
+            if key is not None:
+                done[key] = est
+        label = dep.label
         points.append(est.mean)
         cis.append(est.ci95)
         kpis.append(est.kpis)

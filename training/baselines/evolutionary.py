@@ -109,7 +109,7 @@ def train(req: TrainRequest, name: str) -> Trained:
 
     def deploy(w: NDArray[np.float64]) -> Deployment:
         i = int(np.argmax(scores @ w))
-        return Deployment(policies[i], f"individual{i}")
+        return Deployment(policies[i], f"individual{i}", weight_blind=True)
 
     return Trained(
         deploy,

@@ -14,6 +14,6 @@ def train(req: TrainRequest) -> Trained:
     policy = ScriptedPolicy()
 
     def deploy(w: NDArray[np.float64]) -> Deployment:
-        return Deployment(policy, "scripted")
+        return Deployment(policy, "scripted", weight_blind=True)
 
     return Trained(deploy, 0, 0.0, [], {"note": "fixed settings, nothing learned"})
