@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from numpy.typing import NDArray
 from tqdm import tqdm
 
 from sim_client import layout
@@ -160,12 +161,17 @@ class ApoMorlTrainer:
         log.info("resumed from episode %d (%d ticks)", self.state.episode, self.state.ticks)
 
     # --- the archive -------------------------------------------------------------
-    def archive_round(self) -> None:
-        """Evaluate the current actor at a few preference vectors on held-out seeds."""
+    def archive_round(self, prefs: NDArray[np.float64] | None = None) -> None:
+        """Evaluate the current actor at a few preference vectors on held-out seeds.
+
+        Without `prefs`, the round's vectors rotate through the fixed set.
+        """
         s, cfg = self.state, self.cfg
-        k = cfg.archive_preferences
-        start = (s.archive_round * k) % len(self.archive_prefs)
-        prefs = np.roll(self.archive_prefs, -start, axis=0)[:k]
+        rotating = prefs is None
+        if prefs is None:
+            k = cfg.archive_preferences
+            start = (s.archive_round * k) % len(self.archive_prefs)
+            prefs = np.roll(self.archive_prefs, -start, axis=0)[:k]
         snapshot_id = s.episode
         actor = Actor(cfg.actor_hidden)
         actor.load_state_dict(self.agent.actor.state_dict())
@@ -191,7 +197,8 @@ class ApoMorlTrainer:
                 "archive_size": len(s.archive.entries),
             }
         )
-        s.archive_round += 1
+        if rotating:
+            s.archive_round += 1
 
     # --- the loop ----------------------------------------------------------------
     def run(self, progress: bool = True) -> dict[str, Any]:
@@ -212,6 +219,10 @@ class ApoMorlTrainer:
         )
         t_start = time.perf_counter() - s.wall_s
         try:
+            if cfg.archive_initial and s.episode == 0 and not s.hv_curve:
+                # The actor starts at the scripted prior: measure it, so the archive
+                # holds what training started from unless something dominates it.
+                self.archive_round(np.full((1, layout.N_OBJECTIVES), 1.0 / layout.N_OBJECTIVES))
             while s.episode < self.total_episodes and (cfg.max_ticks is None or s.ticks < cfg.max_ticks):
                 row = self._episode()
                 s.wall_s = time.perf_counter() - t_start

@@ -138,6 +138,8 @@ def summarise(results: list[dict[str, Any]], reference: str = REFERENCE) -> dict
             "cardinality_mean": float(np.mean([r["metrics"]["cardinality"] for r in runs])),
             "hv_max_rel_disagreement": float(max(r["metrics"]["hv_max_rel_disagreement"] for r in runs)),
             "ticks_used_mean": float(np.mean([r["ticks_used"] for r in runs])),
+            # APO-MORL: the share of preference points served by snapshot 0, the untrained prior.
+            "served_by_prior": float(np.mean([_prior_share(r) for r in runs])),
             "train_wall_s_mean": float(np.mean([r["train_wall_s"] for r in runs])),
             "episodes_to_90_mean": float(np.mean(conv90)) if conv90 else None,
             "ticks_to_95_mean": float(np.mean([c["ticks"] for c in conv95])) if conv95 else None,
@@ -172,6 +174,11 @@ def summarise(results: list[dict[str, Any]], reference: str = REFERENCE) -> dict
                 "apo_morl_wins": bool(ref.mean() > other.mean()),
             }
     return {"algorithms": rows, "vs_reference": tests, "reference": reference}
+
+
+def _prior_share(run: dict[str, Any]) -> float:
+    labels = run["front"].get("labels", [])
+    return float(np.mean([str(lab).endswith("-s0") for lab in labels])) if labels else 0.0
 
 
 def _preference_coverage(by_algo: dict[str, list[dict[str, Any]]], rows: dict[str, dict[str, Any]]) -> None:
@@ -222,9 +229,9 @@ def write_tables(summary: dict[str, Any], out_dir: Path, header: dict[str, Any])
         "",
         "## Hypervolume (normalised objective space, origin reference; higher is better)",
         "",
-        "| algorithm | HV mean | std | min | max | CV | EUM | cardinality | vs APO-MORL: improvement % | "
+        "| algorithm | seeds | HV mean | std | min | max | CV | EUM | cardinality | vs APO-MORL: improvement % | "
         "Mann-Whitney p (Bonferroni) | Cohen's d [95 % CI] | APO-MORL better? |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for a in order:
         r = rows[a]
@@ -240,7 +247,8 @@ def write_tables(summary: dict[str, Any], out_dir: Path, header: dict[str, Any])
             )
         )
         md.append(
-            f"| {a} | {_fmt(r['hv_mean'])} | {_fmt(r['hv_std'])} | {_fmt(r['hv_min'])} | {_fmt(r['hv_max'])} | "
+            f"| {a} | {r['runs']} | {_fmt(r['hv_mean'])} | {_fmt(r['hv_std'])} | "
+            f"{_fmt(r['hv_min'])} | {_fmt(r['hv_max'])} | "
             f"{_fmt(r['hv_cv'], 3)} | {_fmt(r['eum_mean'])} | {_fmt(r['cardinality_mean'], 1)} | "
             f"{cmp[0]} | {cmp[1]} | {cmp[2]} | {cmp[3]} |"
         )
@@ -249,6 +257,12 @@ def write_tables(summary: dict[str, Any], out_dir: Path, header: dict[str, Any])
         "Improvement % is (HV_APO-MORL - HV_other) / HV_other. The three hypervolume computations "
         f"(moocore exact, pymoo, Monte Carlo) disagree by at most "
         f"{100 * max(r['hv_max_rel_disagreement'] for r in rows.values()):.3f} % over all runs.",
+        *[
+            f"{a} serves {100 * rows[a]['served_by_prior']:.0f} % of the preference points with snapshot 0, "
+            "the untrained actor (the scripted prior); the rest with learned snapshots."
+            for a in order
+            if a.startswith("apo-morl")
+        ],
         "",
         "## Per-objective scores (mean over preference points and seeds, ± std over seeds)",
         "",

@@ -74,6 +74,8 @@ class ApoMorlConfig:
     """preference vectors evaluated per archive round (rotated through a fixed set)."""
     archive_episodes: int = 2
     """held-out episodes per archive candidate."""
+    archive_initial: bool = True
+    """before training, offer the untrained actor (the scripted prior) at equal weights to the archive."""
     checkpoint_every: int = 20
     """episodes between checkpoints."""
     seed: int = 0

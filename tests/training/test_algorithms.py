@@ -48,6 +48,10 @@ def test_algo_smoke_budget(algo: str, tmp_path: Path) -> None:
     if algo != "scripted":
         assert result["ticks"] > 0
     if algo == "apo-morl":
+        run = json.loads((out / "run.json").read_text())
+        # The untrained actor (the scripted prior) is measured before the first episode.
+        assert run["hv_curve"][0]["episode"] == 0 and run["hv_curve"][0]["ticks"] == 0
+        assert run["hv_curve"][0]["hv"] > 0.0
         # The utility rule reuses this run: same training, another deployment.
         res = _train("apo-morl-utility", out)
         assert res.returncode == 0, res.stderr[-4000:]

@@ -41,7 +41,8 @@ def test_compare_local_pool(tmp_path: Path) -> None:
     assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-4000:]
     assert len(list((tmp_path / "raw").glob("*.json"))) == 6
     md = (tmp_path / "results.md").read_text()
-    assert "| apo-morl |" in md and "Mann-Whitney" in md and "Cohen's d" in md
+    assert "| apo-morl | 2 |" in md and "Mann-Whitney" in md and "Cohen's d" in md
+    assert "apo-morl serves" in md and "with snapshot 0" in md
     rows = list(csv.DictReader((tmp_path / "results.csv").open()))
     assert {r["algorithm"] for r in rows} == {"apo-morl", "scripted", "nsga2"}
     for png in ("hv_boxplot.png", "convergence.png", "front_projections.png", "parallel_coordinates.png"):
