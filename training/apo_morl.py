@@ -176,8 +176,11 @@ class ApoMorlTrainer:
         actor = Actor(cfg.actor_hidden)
         actor.load_state_dict(self.agent.actor.state_dict())
         policy = TorchPolicy(actor)
-        offset = (s.archive_round * cfg.archive_episodes) % (len(ARCHIVE_SEEDS) - cfg.archive_episodes)
-        seeds = ARCHIVE_SEEDS[offset : offset + cfg.archive_episodes]
+        # Every round on the same held-out seeds: the seed moves an objective more than
+        # training does (the scripted controller's throughput is 0.63 on seeds 20000-1
+        # and 0.98 on 10000-1), so candidates measured on different seeds would be
+        # kept or dropped on the luck of their seeds.
+        seeds = ARCHIVE_SEEDS[: cfg.archive_episodes]
         candidates = []
         for w in prefs:
             est = evaluate(policy, w, seeds, self.eval_cell)
