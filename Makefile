@@ -13,13 +13,17 @@ $(BIN)/python:
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
 
-$(VENV)/.runtime: pyproject.toml | $(BIN)/python
-	$(BIN)/pip install --quiet -e .
+# deploy/constraints-runtime.txt pins the runtime closure: the venv, the tests and the image
+# run the same versions, and a new release on PyPI cannot change what CI tests.
+CONSTRAINTS := deploy/constraints-runtime.txt
+
+$(VENV)/.runtime: pyproject.toml $(CONSTRAINTS) | $(BIN)/python
+	$(BIN)/pip install --quiet -c $(CONSTRAINTS) -e .
 	touch $@
 
-$(VENV)/.full: pyproject.toml | $(BIN)/python
+$(VENV)/.full: pyproject.toml $(CONSTRAINTS) | $(BIN)/python
 	$(BIN)/pip install --quiet "$(TORCH_SPEC)"
-	$(BIN)/pip install --quiet -e '.[train,peers,dev]'
+	$(BIN)/pip install --quiet -c $(CONSTRAINTS) -e '.[train,peers,dev]'
 	touch $@ $(VENV)/.runtime
 
 run: $(VENV)/.runtime

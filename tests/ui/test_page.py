@@ -161,8 +161,12 @@ def test_slider_changes_the_priorities_through_rest(browser: Browser, svc: Servi
     # The other five shared the remaining 0.4 in their old proportions (equal here).
     assert all(abs(weights[o] - 0.08) < 0.011 for o in OBJ[:5])
     assert page.inner_text("#weight-sum") == "1.00"
-    record = admin.get("/api/v1/audit", params={"action": "priorities", "limit": 1}).json()["records"][0]
-    assert record["interface"] == "ui" and record["role"] == "operator"
+    # The audit row is written off the event loop, so it may land just after the weights.
+    records = wait_for(
+        lambda: admin.get("/api/v1/audit", params={"action": "priorities", "limit": 1}).json()["records"],
+        what="the audit record of the change",
+    )
+    assert records[0]["interface"] == "ui" and records[0]["role"] == "operator"
     assert errors == []
     page.context.close()
 
@@ -298,8 +302,19 @@ def test_sigterm_with_the_page_open_stops_cleanly(browser: Browser, tmp_path: Pa
         log = service.log()
         assert "service stopped cleanly" in log and "arm at rest: True" in log
         assert "timeout graceful shutdown exceeded" not in log
-        for pid in renderers:
-            assert not Path(f"/proc/{pid}").exists() or "zombie" in Path(f"/proc/{pid}/status").read_text()
+
+        # The service waits 2 s for its render process and then kills it; a process at
+        # SCHED_IDLE on a busy machine may need a moment more to be reaped.
+        def gone() -> bool:
+            for pid in renderers:
+                try:
+                    if "zombie" not in Path(f"/proc/{pid}/status").read_text():
+                        return False
+                except FileNotFoundError:
+                    pass
+            return True
+
+        wait_for(gone, timeout=10.0, what="the render process to exit")
         page.context.close()
     finally:
         service.stop(signal.SIGKILL)

@@ -3,12 +3,20 @@
 Both run on SortingCell-v0 behind the same action repeat as everyone else. Their
 own weight-selection evaluations (GPI-LS) step an evaluation copy of the cell;
 those ticks are counted and reported separately as `eval_ticks`.
+
+One change of cost, not of method: morl-baselines' `LinearSupport.next_weight`
+(gpi-ls) re-runs the evaluation rollouts of every corner weight once for each
+corner weight, so a call costs |corners|^2 episodes; in six objectives that took
+a smoke-budget run past 10 minutes. `_one_rollout_per_corner` evaluates each
+corner once per call and hands the same estimate to every priority it computes.
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
 import time
+from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
@@ -30,6 +38,35 @@ class PeerPolicy:
 
     def act(self, obs: NDArray[np.float32]) -> NDArray[np.float32]:
         return np.asarray(self.agent.eval(obs, self.w), dtype=np.float32).reshape(-1)
+
+
+@contextlib.contextmanager
+def _one_rollout_per_corner() -> Iterator[None]:
+    """Within one `next_weight` call, evaluate each weight once (see the module docstring)."""
+    from morl_baselines.multi_policy.linear_support import linear_support as ls
+
+    evaluate, next_weight = ls.policy_evaluation_mo, ls.LinearSupport.next_weight
+
+    def once_per_call(self: Any, *args: Any, **kwargs: Any) -> Any:
+        seen: dict[bytes, Any] = {}
+
+        def cached(agent: Any, env: Any, w: NDArray[np.float64], *a: Any, **k: Any) -> Any:
+            key = np.asarray(w, dtype=np.float64).tobytes()
+            if key not in seen:
+                seen[key] = evaluate(agent, env, w, *a, **k)
+            return seen[key]
+
+        ls.policy_evaluation_mo = cached
+        try:
+            return next_weight(self, *args, **kwargs)
+        finally:
+            ls.policy_evaluation_mo = evaluate
+
+    ls.LinearSupport.next_weight = once_per_call
+    try:
+        yield
+    finally:
+        ls.LinearSupport.next_weight = next_weight
 
 
 def train(req: TrainRequest, name: str) -> Trained:
@@ -71,15 +108,16 @@ def train(req: TrainRequest, name: str) -> Trained:
             seed=req.seed,
             device="cpu",
         )
-        agent.train(
-            total_timesteps=steps,
-            eval_env=eval_env,
-            ref_point=ref_point,
-            weight_selection_algo="gpi-ls",
-            timesteps_per_iter=max(1, steps // 4),
-            num_eval_episodes_for_front=1,
-            checkpoints=False,
-        )
+        with _one_rollout_per_corner():
+            agent.train(
+                total_timesteps=steps,
+                eval_env=eval_env,
+                ref_point=ref_point,
+                weight_selection_algo="gpi-ls",
+                timesteps_per_iter=max(1, steps // 4),
+                num_eval_episodes_for_front=1,
+                checkpoints=False,
+            )
     wall = time.perf_counter() - t0
 
     def deploy(w: NDArray[np.float64]) -> Deployment:
