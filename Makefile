@@ -39,7 +39,7 @@ typecheck: $(VENV)/.full
 	$(BIN)/mypy
 
 pytest: $(VENV)/.full
-	$(BIN)/pytest -q
+	$(BIN)/pytest -q --durations=15
 
 default-archive: $(VENV)/.full
 	$(BIN)/apo-morl train --algo apo-morl --seed 0 --out runs/default
