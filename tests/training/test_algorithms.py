@@ -47,6 +47,9 @@ def test_algo_smoke_budget(algo: str, tmp_path: Path) -> None:
     assert len(result["points"]) == 3
     if algo != "scripted":
         assert result["ticks"] > 0
+    if algo in ("nsga2", "spea2", "moead"):
+        # The tick budget (3 000 on smoke), overshot by at most the last rollout (20 s = 400 ticks).
+        assert 3_000 <= result["ticks"] <= 3_400
     if algo == "apo-morl":
         run = json.loads((out / "run.json").read_text())
         # The untrained actor (the scripted prior) is measured before the first episode.

@@ -18,6 +18,7 @@ from pymoo.algorithms.moo.nsga2 import NSGA2
 from pymoo.algorithms.moo.spea2 import SPEA2
 from pymoo.core.callback import Callback
 from pymoo.core.problem import ElementwiseProblem
+from pymoo.core.termination import Termination
 from pymoo.optimize import minimize
 from pymoo.util.ref_dirs import get_reference_directions
 
@@ -42,14 +43,22 @@ class FixedAction:
 class CellProblem(ElementwiseProblem):
     """Minimise 1 - scores of one rollout with the fixed action x."""
 
-    def __init__(self, cell: Cell, seed: int) -> None:
+    def __init__(self, cell: Cell, seed: int, budget_ticks: int | None = None) -> None:
         super().__init__(n_var=ACTION.size, n_obj=N_OBJECTIVES, xl=-1.0, xu=1.0)
         self.cell = cell
         self.seed = seed
+        self.budget_ticks = budget_ticks
         self.evaluations = 0
         self.ticks = 0
+        self.unscored = 0
 
     def _evaluate(self, x: NDArray[np.float64], out: dict[str, Any], *args: Any, **kwargs: Any) -> None:
+        if self.budget_ticks is not None and self.ticks >= self.budget_ticks:
+            # The budget ran out inside a generation: the rest of it scores zero
+            # (dominated by every rolled-out individual) instead of costing ticks.
+            self.unscored += 1
+            out["F"] = np.ones(N_OBJECTIVES)
+            return
         policy = FixedAction(x)
         self.cell.reset((self.seed * 7919 + self.evaluations) % 10_000, EQUAL)
         while True:
@@ -59,6 +68,17 @@ class CellProblem(ElementwiseProblem):
         self.evaluations += 1
         self.ticks += self.cell.steps
         out["F"] = 1.0 - r.scores
+
+
+class TickBudget(Termination):
+    """Stop once the rollouts have used the environment-tick budget (episodes vary in length)."""
+
+    def __init__(self, budget_ticks: int) -> None:
+        super().__init__()  # pymoo deep-copies the termination, so it holds no reference to the cell
+        self.budget_ticks = budget_ticks
+
+    def _update(self, algorithm: Any) -> float:
+        return min(1.0, algorithm.problem.ticks / self.budget_ticks)
 
 
 class _Curve(Callback):
@@ -82,7 +102,7 @@ class _Curve(Callback):
 
 def train(req: TrainRequest, name: str) -> Trained:
     cell = Cell(req.cell_config)
-    problem = CellProblem(cell, req.seed)
+    problem = CellProblem(cell, req.seed, req.ticks)
     n_evals = max(4, req.ticks // ticks_per_episode(req.cell_config))
     pop = int(max(N_OBJECTIVES, min(20, n_evals // 5)))  # MOEA/D needs a direction per objective at least
     # The same prior knowledge APO-MORL's actor starts from: the scripted set point is
@@ -100,7 +120,7 @@ def train(req: TrainRequest, name: str) -> Trained:
         raise ValueError(f"unknown pymoo algorithm {name!r}")
     curve = _Curve(problem)
     t0 = time.perf_counter()
-    res = minimize(problem, algo, termination=("n_eval", n_evals), seed=req.seed, callback=curve, verbose=False)
+    res = minimize(problem, algo, termination=TickBudget(req.ticks), seed=req.seed, callback=curve, verbose=False)
     wall = time.perf_counter() - t0
     xs = np.atleast_2d(res.X)
     scores = 1.0 - np.atleast_2d(res.F)
@@ -116,6 +136,6 @@ def train(req: TrainRequest, name: str) -> Trained:
         problem.ticks,
         wall,
         curve.curve,
-        {"evaluations": problem.evaluations, "pop_size": pop},
+        {"evaluations": problem.evaluations, "unscored": problem.unscored, "pop_size": pop},
         n_policies=len(policies),
     )
