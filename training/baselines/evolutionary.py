@@ -103,6 +103,7 @@ class _Curve(Callback):
 def train(req: TrainRequest, name: str) -> Trained:
     cell = Cell(req.cell_config)
     problem = CellProblem(cell, req.seed, req.ticks)
+    # Only sizes the population now; the run stops on ticks (TickBudget).
     n_evals = max(4, req.ticks // ticks_per_episode(req.cell_config))
     pop = int(max(N_OBJECTIVES, min(20, n_evals // 5)))  # MOEA/D needs a direction per objective at least
     # The same prior knowledge APO-MORL's actor starts from: the scripted set point is
