@@ -70,6 +70,7 @@ class ApoMorlAgent:
         rew = torch.as_tensor(batch["rew"])
         nxt = torch.as_tensor(batch["next_obs"])
         done = torch.as_tensor(batch["done"]).unsqueeze(-1)
+        discount = cfg.gamma ** torch.as_tensor(batch["steps"]).unsqueeze(-1)
         w = obs[:, W_SLICE]
         weight = torch.as_tensor(isw).unsqueeze(-1)
         with torch.no_grad():
@@ -81,7 +82,7 @@ class ApoMorlAgent:
                 qt = pick1 * q1t + (1 - pick1) * q2t
             else:
                 qt = q1t
-            target = rew + cfg.gamma * (1 - done) * qt
+            target = rew + discount * (1 - done) * qt
         q1, q2 = self.critic(obs, act)
         td1 = target - q1
         td2 = target - q2

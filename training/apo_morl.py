@@ -6,6 +6,7 @@ import csv
 import json
 import logging
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -25,6 +26,7 @@ from training.evaluate import ARCHIVE_SEEDS, evaluate, hypervolume, preference_s
 from training.nets import Actor
 from training.pareto import ArchiveEntry, ParetoArchive
 from training.preferences import AdaptivePreferences, sample_episode_weights
+from training.replay import PrioritizedReplay
 from training.wrappers import ActionRepeat
 
 log = logging.getLogger(__name__)
@@ -78,6 +80,36 @@ def _noise(cfg: ApoMorlConfig, episode: int, total: int) -> float:
     return cfg.noise_start + frac * (cfg.noise_end - cfg.noise_start)
 
 
+class NStep:
+    """Turns one-step transitions into n-step ones (sum of gamma^k r_k, the state n decisions on)."""
+
+    def __init__(self, replay: PrioritizedReplay, n: int, gamma: float) -> None:
+        self.replay, self.n, self.gamma = replay, n, gamma
+        self.pending: deque[tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.float32]]] = deque()
+
+    def add(
+        self,
+        obs: NDArray[np.float32],
+        action: NDArray[np.float32],
+        reward: NDArray[np.float32],
+        nxt: NDArray[np.float32],
+        terminated: bool,
+        end: bool,
+    ) -> None:
+        """Queue a step; at the episode's end (terminal or truncated) flush the shorter tails."""
+        self.pending.append((obs, action, reward))
+        if len(self.pending) == self.n and not end:
+            self._emit(nxt, False)
+        while end and self.pending:
+            self._emit(nxt, terminated)
+
+    def _emit(self, nxt: NDArray[np.float32], terminated: bool) -> None:
+        k = len(self.pending)
+        ret = sum(self.gamma**i * r for i, (_, _, r) in enumerate(self.pending))
+        obs, action, _ = self.pending.popleft()
+        self.replay.add(obs, action, np.asarray(ret, dtype=np.float32), nxt, terminated, steps=k)
+
+
 class ApoMorlTrainer:
     """Runs (or resumes) one APO-MORL training run into `run_dir`."""
 
@@ -111,7 +143,7 @@ class ApoMorlTrainer:
             "agent": self.agent.state_dict(),
             "replay": {
                 k: getattr(self.agent.replay, k)
-                for k in ("obs", "next_obs", "act", "rew", "done", "pos", "full", "max_priority")
+                for k in ("obs", "next_obs", "act", "rew", "done", "steps", "pos", "full", "max_priority")
             }
             | {"tree": self.agent.replay.tree.tree, "rng": self.agent.replay.rng.bit_generator.state},
             "prefs": {
@@ -139,8 +171,9 @@ class ApoMorlTrainer:
         payload = torch.load(self.checkpoint_path, weights_only=False)
         self.agent.load_state_dict(payload["agent"])
         rp = self.agent.replay
-        for k in ("obs", "next_obs", "act", "rew", "done", "pos", "full", "max_priority"):
-            setattr(rp, k, payload["replay"][k])
+        for k in ("obs", "next_obs", "act", "rew", "done", "steps", "pos", "full", "max_priority"):
+            if k in payload["replay"]:  # checkpoints before n-step returns have no "steps" (all 1)
+                setattr(rp, k, payload["replay"][k])
         rp.tree.tree = payload["replay"]["tree"]
         rp.rng.bit_generator.state = payload["replay"]["rng"]
         self.prefs.weights = payload["prefs"]["weights"]
@@ -252,10 +285,16 @@ class ApoMorlTrainer:
         cfg, s, agent = self.cfg, self.state, self.agent
         w, source = sample_episode_weights(self.rng, self.prefs, cfg.p_adaptive)
         noise = _noise(cfg, s.episode, self.total_episodes)
+        # The noise splits into a part held for the episode and white noise per decision
+        # (equal total variance): the actions are set points whose effect shows over a
+        # pick cycle, which a 0.25 s wiggle barely moves.
+        held = self.rng.normal(0.0, noise * np.sqrt(cfg.noise_held), layout.ACTION.size) if cfg.noise_held else 0.0
+        white = noise * np.sqrt(1.0 - cfg.noise_held)
         obs, _ = self.env.reset(seed=_episode_seed(cfg.seed, s.episode), options={"weights": w})
         ticks0 = self.env.ticks
         losses: dict[str, list[float]] = {"critic_loss": [], "actor_loss": [], "q_scalar": []}
         warm = self.rng.uniform(-1, 1, layout.ACTION.size)
+        steps = NStep(agent.replay, cfg.n_step, cfg.gamma)
         info: dict[str, Any] = {}
         while True:
             if s.decisions < cfg.learning_starts:
@@ -264,9 +303,9 @@ class ApoMorlTrainer:
                 # critic little; whole-episode settings span the trade-offs.
                 action = np.clip(warm + self.rng.normal(0.0, 0.1, warm.size), -1, 1).astype(np.float32)
             else:
-                action = agent.act(obs, noise)
+                action = np.clip(agent.act(obs, white) + held, -1, 1).astype(np.float32)
             nxt, reward, terminated, truncated, info = self.env.step(action)
-            agent.replay.add(obs, action, reward, nxt, terminated)
+            steps.add(obs, action, reward, nxt, terminated, end=terminated or truncated)
             s.decisions += 1
             obs = nxt
             if s.decisions >= cfg.learning_starts and len(agent.replay) >= cfg.batch_size:

@@ -130,6 +130,10 @@ def compare(
     ray_address: Annotated[str | None, typer.Option(help="Run on this Ray cluster (e.g. ray://head:10001).")] = None,
     ray: Annotated[bool, typer.Option("--ray", help="Run on a local Ray instance.")] = False,
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
+    rescore: Annotated[
+        bool,
+        typer.Option(help="First recompute the metrics of finished runs from their stored fronts (no retraining)."),
+    ] = False,
 ) -> None:
     """Every algorithm x seed on one budget: raw JSON, Markdown/CSV tables and PNG plots."""
     _need_train_extra()
@@ -144,7 +148,7 @@ def compare(
             f"unknown algorithms {unknown}; choose from {', '.join(ALGO_NAMES)}", param_hint="--algos"
         )
     command = "apo-morl " + " ".join(shlex.quote(a) for a in sys.argv[1:])
-    summary = run_compare(names, list(range(seeds)), budget, out, workers, ray_address, ray, command, progress)
+    summary = run_compare(names, list(range(seeds)), budget, out, workers, ray_address, ray, command, progress, rescore)
     for algo, row in sorted(summary["algorithms"].items(), key=lambda kv: -kv[1]["hv_mean"]):
         console.print(f"{algo:10s} HV {row['hv_mean']:.4f} ± {row['hv_std']:.4f}  EUM {row['eum_mean']:.4f}")
     console.print(f"tables and plots in {out}/ (results.md, results.csv, *.png)")

@@ -25,7 +25,7 @@ from scipy import stats
 
 from sim_client.layout import OBJECTIVES
 from training.algorithms import DEPENDS
-from training.runs import run_one
+from training.runs import rescore, run_one
 
 log = logging.getLogger(__name__)
 REFERENCE = "apo-morl"
@@ -366,10 +366,17 @@ def compare(
     use_ray: bool = False,
     command: str = "",
     progress: bool = True,
+    rescore_existing: bool = False,
 ) -> dict[str, Any]:
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
+    if rescore_existing:
+        from tqdm import tqdm
+
+        existing = [raw_path(out_dir, a, s) for a in algorithms for s in seeds if raw_path(out_dir, a, s).exists()]
+        for path in tqdm(existing, desc="rescore", unit="run", disable=not progress):
+            rescore(path)
     run_all(algorithms, seeds, budget, out_dir, workers, ray_address, use_ray, progress)
     results = [r for r in load_results(out_dir) if r["algorithm"] in algorithms and r["seed"] in seeds]
     summary = summarise(results)

@@ -54,6 +54,8 @@ class ApoMorlConfig:
     target_noise_clip: float = 0.5
     updates_per_decision: int = 1
     """gradient steps per learner decision."""
+    n_step: int = 16
+    """rewards summed per replayed transition before bootstrapping (16 decisions = 4 s, one pick cycle)."""
     learning_starts: int = 50
     """decisions of uniform random actions before learning starts (the prior makes a long warm-up unneeded)."""
     noise_start: float = 0.2
@@ -62,6 +64,8 @@ class ApoMorlConfig:
     """exploration noise at the end of the schedule."""
     noise_decay_fraction: float = 0.75
     """fraction of the run over which the noise decays linearly (150 of 200 episodes)."""
+    noise_held: float = 0.75
+    """share of the noise variance drawn once per episode and held (0: white noise per decision)."""
     p_adaptive: float = 0.5
     """probability an episode uses the A2-adapted weights rather than a uniform draw."""
     a2: A2Rule = field(default_factory=A2Rule)

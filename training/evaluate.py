@@ -210,22 +210,34 @@ def hypervolume(points: NDArray[np.float64], mc_samples: int = 1_000_000, seed: 
 
 
 def monte_carlo_hypervolume(points: NDArray[np.float64], samples: int, seed: int = 0, chunk: int = 200_000) -> float:
-    """Fraction of uniform samples in [0, 1]^m dominated by at least one point (nan for 0 samples)."""
+    """Monte Carlo hypervolume by the Karp-Luby union estimator (nan for 0 samples).
+
+    The dominated region is the union of the boxes [0, p] (origin reference). Each
+    sample picks box i with probability vol_i / sum(vol), a uniform point x in it,
+    and counts the c(x) boxes that contain x; sum(vol) * mean(1 / c) is unbiased
+    (Bringmann and Friedrich's hypervolume FPRAS). Unlike uniform samples in the
+    unit cube, no sample falls outside the front, so the relative error stays small
+    for fronts whose hypervolume is near zero (9 % off at 4e6 cube samples before).
+    """
     if samples <= 0:
         return math.nan
     rng = np.random.default_rng(seed)
-    m = points.shape[1]
-    hit = 0
+    vols = np.prod(points, axis=1)
+    total = float(vols.sum())
+    if total <= 0.0:
+        return 0.0
+    acc = 0.0
     done = 0
     while done < samples:
         n = min(chunk, samples - done)
-        u = rng.random((n, m))
-        dominated = np.zeros(n, dtype=bool)
+        box = rng.choice(len(points), size=n, p=vols / total)
+        x = rng.random((n, points.shape[1])) * points[box]
+        cover = np.zeros(n)
         for p in points:
-            dominated |= np.all(u <= p, axis=1)
-        hit += int(dominated.sum())
+            cover += np.all(x <= p, axis=1)
+        acc += float(np.sum(1.0 / cover))  # cover >= 1: x lies in its own box
         done += n
-    return hit / samples
+    return total * acc / samples
 
 
 def expected_utility(points: NDArray[np.float64], preferences: NDArray[np.float64]) -> float:
@@ -237,16 +249,23 @@ def expected_utility(points: NDArray[np.float64], preferences: NDArray[np.float6
 
 def front_metrics(front: FrontResult, mc_samples: int = 1_000_000) -> dict[str, Any]:
     """HV (three ways), EUM, the utility actually delivered at each point, cardinality."""
-    hv = hypervolume(front.points, mc_samples)
-    nd = non_dominated(front.points)
-    delivered = float(np.mean(np.sum(front.preferences * front.points, axis=1)))
+    return point_metrics(front.points, front.preferences, mc_samples)
+
+
+def point_metrics(
+    points: NDArray[np.float64], preferences: NDArray[np.float64], mc_samples: int = 1_000_000
+) -> dict[str, Any]:
+    """front_metrics on the bare arrays (a raw result's stored front can be rescored)."""
+    hv = hypervolume(points, mc_samples)
+    nd = non_dominated(points)
+    delivered = float(np.mean(np.sum(preferences * points, axis=1)))
     return {
         "hypervolume": hv.moocore,
         "hypervolume_pymoo": hv.pymoo,
         "hypervolume_mc": hv.monte_carlo,
         "hv_mc_samples": hv.mc_samples,
         "hv_max_rel_disagreement": hv.max_rel_disagreement,
-        "eum": expected_utility(front.points, front.preferences),
+        "eum": expected_utility(points, preferences),
         "delivered_utility": delivered,
-        "cardinality": len({tuple(np.round(p, 6)) for p in front.points[nd]}),
+        "cardinality": len({tuple(np.round(p, 6)) for p in points[nd]}),
     }

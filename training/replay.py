@@ -48,7 +48,11 @@ class SumTree:
 
 
 class PrioritizedReplay:
-    """Transitions (s, a, r in R^6, s', done) sampled in proportion to priority^alpha."""
+    """Transitions (s, a, r in R^6, s', done, k) sampled in proportion to priority^alpha.
+
+    r is the discounted sum of k rewards (k = 1 for one-step transitions) and s'
+    the state k decisions later, so the target bootstraps with gamma^k.
+    """
 
     def __init__(
         self,
@@ -68,6 +72,7 @@ class PrioritizedReplay:
         self.act = np.zeros((capacity, act_dim), np.float32)
         self.rew = np.zeros((capacity, rew_dim), np.float32)
         self.done = np.zeros(capacity, np.float32)
+        self.steps = np.ones(capacity, np.float32)
         self.tree = SumTree(capacity)
         self.max_priority = 1.0
         self.pos = 0
@@ -84,9 +89,11 @@ class PrioritizedReplay:
         rew: NDArray[np.float32],
         next_obs: NDArray[np.float32],
         done: bool,
+        steps: int = 1,
     ) -> None:
         i = self.pos
         self.obs[i], self.act[i], self.rew[i], self.next_obs[i], self.done[i] = obs, act, rew, next_obs, float(done)
+        self.steps[i] = steps
         # New transitions get the highest priority seen, so each is replayed at least once soon.
         self.tree.update(np.array([i]), np.array([self.max_priority**self.alpha]))
         self.pos = (self.pos + 1) % self.capacity
@@ -111,6 +118,7 @@ class PrioritizedReplay:
             "rew": self.rew[idx],
             "next_obs": self.next_obs[idx],
             "done": self.done[idx],
+            "steps": self.steps[idx],
         }
         return data, idx, w
 

@@ -14,7 +14,7 @@ import numpy as np
 from sim_client.config import CellConfig
 from training.algorithms import ALGORITHMS, TrainRequest
 from training.config import BUDGET_TICKS
-from training.evaluate import EvalProtocol, evaluate_front, front_metrics
+from training.evaluate import EvalProtocol, evaluate_front, front_metrics, point_metrics
 
 log = logging.getLogger(__name__)
 
@@ -117,6 +117,22 @@ def run_one(
         train_wall,
         eval_wall,
     )
+    return result
+
+
+def rescore(raw: Path) -> dict[str, Any]:
+    """Recompute a raw result's metrics from its stored front with the current code; rewrites the file.
+
+    The front (the measured objective vectors) is what training and evaluation
+    produced; the metrics are a function of it, so a change to how they are
+    computed needs no new run.
+    """
+    result: dict[str, Any] = json.loads(raw.read_text())
+    front = result["front"]
+    result["metrics"] = point_metrics(
+        np.asarray(front["points"], dtype=np.float64), np.asarray(front["preferences"], dtype=np.float64), MC_SAMPLES
+    )
+    raw.write_text(json.dumps(result, indent=2, default=_json_default))
     return result
 
 
