@@ -280,6 +280,9 @@ def write_manifest(manifest: Manifest, path: str | Path) -> Path:
     p.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=".manifest.", suffix=".tmp", dir=p.parent)
     try:
+        # mkstemp creates the file 0600; an archive is read by the service's own user
+        # (in the container, not the one who exported it), like the ONNX files beside it.
+        os.fchmod(fd, 0o644)
         with os.fdopen(fd, "w", encoding="utf-8") as f:
             f.write(text + "\n")
         os.replace(tmp, p)

@@ -44,6 +44,12 @@ def test_round_trip_and_checksums(make_archive: ArchiveFactory, tmp_path: Path) 
     assert read_manifest(arch / MANIFEST_NAME) == m  # the file itself works too
 
 
+def test_written_manifest_is_readable_by_other_users(make_archive: ArchiveFactory, tmp_path: Path) -> None:
+    # The service in the container runs as its own user, not the one who exported.
+    out = write_manifest(read_manifest(make_archive(n_entries=1)), tmp_path / "copy")
+    assert out.stat().st_mode & 0o777 == 0o644
+
+
 def test_sim_client_style_layouts_with_extra_keys_are_accepted(make_archive: ArchiveFactory) -> None:
     """Layout dicts carry a 'kind' key and future minors may add fields: unknown keys are ignored."""
     arch = make_archive()
