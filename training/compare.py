@@ -374,7 +374,7 @@ def compare(
     if rescore_existing:
         from tqdm import tqdm
 
-        existing = [raw_path(out_dir, a, s) for a in algorithms for s in seeds if raw_path(out_dir, a, s).exists()]
+        existing = [p for a in algorithms for s in seeds if (p := raw_path(out_dir, a, s)).exists()]
         for path in tqdm(existing, desc="rescore", unit="run", disable=not progress):
             rescore(path)
     run_all(algorithms, seeds, budget, out_dir, workers, ray_address, use_ray, progress)
