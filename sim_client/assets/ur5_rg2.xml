@@ -32,9 +32,9 @@
       <default class="pad">
         <!-- Rubber pads, mu = 0.6: a 2 x 2 grid of sphere contacts per finger, 16 mm apart
              in depth and 12 mm in height (the TCP is 2 mm above the upper row), so friction
-             couples resist turning in the grip. solmix makes the pad contact parameters, not
+             couples resist turning in the grip. priority makes the pad contact parameters, not
              the bouncier part ones, govern the grip (less soft-friction creep). -->
-        <geom type="sphere" size="0.004" friction="0.6 0.005 0.0001" condim="3" solmix="1000"
+        <geom type="sphere" size="0.004" friction="0.6 0.005 0.0001" condim="3" priority="1"
               solref="0.004 1" solimp="0.95 0.99 0.001" rgba="0.9 0.4 0.1 1" mass="0.002"/>
       </default>
     </default>
