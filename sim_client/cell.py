@@ -24,7 +24,7 @@ from sim_client.controller import Command, PickPlaceController, Sensed, Settings
 from sim_client.kpis import KpiAccumulator
 from sim_client.motion import ACCEL_LIMIT, JERK_LIMIT, JointInterpolator
 from sim_client.perception import Camera, Track
-from sim_client.safety import filter_action
+from sim_client.safety import SafetyVerdict, bound_action, filter_action
 
 Vec = NDArray[np.float64]
 
@@ -172,9 +172,8 @@ class Cell:
         self._queue = sorted(self.parts, key=lambda p: p.arrival)
         for i in range(specs.N_OBJECTS):
             self._park_part(i)
-        self.person = person_mod.Person(
-            person_mod.schedule(rng_person, cfg.person_mean_interval, cfg.time_cap) if cfg.person_enabled else []
-        )
+        visits = person_mod.schedule(rng_person, cfg.person_first_visit, cfg.person_gap, cfg.time_cap)
+        self.person = person_mod.Person(visits if cfg.person_enabled else [])
         self._rng_belt = rng_belt
         self.camera = Camera(rng_noise, cfg.sensor_noise, cfg.yaw_noise_deg)
         self.tracks: dict[int, Track] = {}
@@ -207,6 +206,8 @@ class Cell:
         self.tcp_speed = 0.0
         self._last_acc = np.zeros(6)
         self.protective_stop = False
+        self.reduced_speed = False
+        self.safety_radius = 3.0
         self._belt_held = False
         mujoco.mj_forward(m, d)
 
@@ -267,27 +268,26 @@ class Cell:
         self,
         action: NDArray[Any],
         protective_stop: bool = False,
-        speed_scale: float = 1.0,
-        belt_cap: float | None = None,
+        external_radius: float | None = None,
     ) -> TickResult:
         """Advance 50 ms with a [-1, 1] action; returns the vector reward.
 
-        `protective_stop`, `speed_scale` (on the joint speed limits) and `belt_cap`
-        come from a safety filter; with `CellConfig.safety_filter` the cell applies
-        sim_client.safety itself.
+        The safety filter (sim_client.safety) bounds the action against the nearest
+        person: the simulated one, or `external_radius` (a safety scanner's reading,
+        m from the base axis) when that is nearer. `protective_stop` brakes the arm
+        and stops the belt (a stopped run, an emergency stop).
         """
         cfg, m, d = self.cfg, self.model, self.data
+        radius = self.person_radius if external_radius is None else min(self.person_radius, external_radius)
+        self.safety_radius = radius
         if cfg.safety_filter:
-            verdict = filter_action(action, d.qpos[self._arm_qadr], self.person_radius)
-            action = verdict.action
-            protective_stop = protective_stop or verdict.protective_stop
-            speed_scale = min(speed_scale, verdict.speed_scale)
-            belt_cap = verdict.belt_cap if belt_cap is None else min(belt_cap, verdict.belt_cap or belt_cap)
-        phys = layout.action_to_physical(action)
-        settings = Settings.from_physical(phys)
-        settings.speed = settings.speed * max(0.0, min(1.0, speed_scale))
-        if belt_cap is not None:
-            settings.belt_speed = min(settings.belt_speed, belt_cap)
+            verdict = filter_action(action, d.qpos[self._arm_qadr], radius)
+        else:
+            verdict = SafetyVerdict(bound_action(action), 1.0, None, protective_stop=False, reduced=False)
+        self.reduced_speed = verdict.reduced
+        settings = Settings.from_physical(layout.action_to_physical(verdict.action))
+        scale = max(0.0, min(1.0, verdict.speed_scale))
+        protective_stop = protective_stop or verdict.protective_stop
         self.protective_stop = protective_stop
         self._arrivals()
         self._update_person()
@@ -311,18 +311,30 @@ class Cell:
         )
         was_stopped = self.controller.phase == "stopped"
         protective_stop = protective_stop or self.time < self._contact_stop_until
-        cmd, ev = self.controller.tick(sensed, settings, self.interp, protective_stop)
+        cmd, ev = self.controller.tick(sensed, settings, self.interp, protective_stop, scale)
+        if cmd.settings is not None:
+            settings = cmd.settings  # what the controller holds for this part or contact phase
         if protective_stop and not was_stopped:
             self.kpi.protective_stops += 1
         if cmd.belt_hold and not self._belt_held:
             self.kpi.belt_holds += 1
         self._belt_held = cmd.belt_hold
-        self._update_belt(0.0 if cmd.belt_hold else settings.belt_speed)
-        speed = np.ones(6) if cmd.brake else settings.speed
-        if cmd.velocity_mode:
-            self.interp.plan_velocity(cmd.qd_target, speed)
+        belt = settings.belt_speed if verdict.belt_cap is None else min(settings.belt_speed, verdict.belt_cap)
+        if protective_stop:
+            belt = 0.0  # a stopped cell stops its conveyor too
+        self._update_belt(0.0 if cmd.belt_hold else belt)
+        if cmd.brake:
+            speed, accel_scale = np.ones(6), np.ones(6)
+        elif scale < 1.0:
+            # The reduced limit applies now, and the arm brakes to it with its full
+            # acceleration, not with the policy's gentler one.
+            speed, accel_scale = settings.speed * scale, np.ones(6)
         else:
-            self.interp.plan(cmd.q_target, cmd.qd_target, speed, cmd.min_duration)
+            speed, accel_scale = settings.speed, settings.speed
+        if cmd.velocity_mode:
+            self.interp.plan_velocity(cmd.qd_target, speed, accel_scale)
+        else:
+            self.interp.plan(cmd.q_target, cmd.qd_target, speed, cmd.min_duration, accel_scale)
         self.interp.sample(self._times, self._sp_pos, self._sp_vel, self._sp_acc)
         self._grip_force = settings.grip_force
         m.actuator_forcerange[self._jaw_act] = (-settings.grip_force, settings.grip_force)
@@ -456,6 +468,10 @@ class Cell:
             self.person_separation = max(0.0, float(sep))
             k.min_separation = min(k.min_separation, self.person_separation)
             if self.person_radius < specs.COLLABORATIVE_RADIUS:
+                # Exposure: the person is in the collaborative zone. What the arm does
+                # meanwhile is the safety objective, scored per second of exposure.
+                k.exposure_s += cfg.ctrl_dt
+                k.exposure_speed += self.tcp_speed / specs.REDUCED_TCP_SPEED * cfg.ctrl_dt
                 allowed = 0.0 if self.person_radius < specs.RESTRICTED_RADIUS else specs.REDUCED_TCP_SPEED
                 excess = max(0.0, self.tcp_speed - allowed) / specs.REDUCED_TCP_SPEED
                 k.speed_penalty += excess * cfg.ctrl_dt
@@ -557,6 +573,8 @@ class Cell:
             ob[sl("target_dims")] = tr.dims
             ob[sl("target_valid")] = 1.0
         ob[sl("belt_speed")] = self.belt_speed
+        on_belt = sum(1 for i in self.tracks if self.parts[i].state == "belt")
+        ob[sl("belt_queue")] = on_belt / 5.0
         occ = self.controller.occupancy
         ob[sl("station_occupancy")] = [occ[s] / specs.STATION_CAPACITY for s in specs.STATIONS]
         ob[sl("person_separation")] = self.person_separation

@@ -20,8 +20,8 @@ class ObjectiveScales:
     penalty. docs/objectives.md gives the measurements behind the constants.
     """
 
-    throughput_max: float = 12.0
-    """placements/min scoring 1: the mean arrival rate (0.2 parts/s)."""
+    throughput_max: float = 24.0
+    """correct placements/min scoring 1 (2.5 s a part, about the arm's limit at full speed)."""
     cycle_best: float = 2.0
     """s per cycle scoring 1 (about the arm's limit)."""
     cycle_worst: float = 10.0
@@ -34,10 +34,11 @@ class ObjectiveScales:
     """mean pose error in mm scoring 0 (0 mm scores 1)."""
     wear_worst: float = 10.0
     """wear index per placement scoring 0 (0 scores 1)."""
-    safety_scale: float = 8.0
-    """penalty-seconds that reduce the safety score to 1/e."""
+    safety_scale: float = 1.0
+    """exposure risk (mean TCP speed in the collaborative zone / 250 mm/s, plus penalties) that
+    reduces the safety score to 1/e."""
     collision_penalty: float = 5.0
-    """penalty-seconds added per collision event."""
+    """risk added per collision event."""
 
 
 @dataclass(frozen=True)
@@ -49,9 +50,11 @@ class CellConfig:
     sim_dt: float = 0.002
     """physics step, s; must divide ctrl_dt."""
     time_cap: float = 120.0
-    """episode time cap, s (12 parts arrive in about 60 s)."""
-    arrival_rate: float = 0.2
-    """Poisson arrival rate of parts on the belt, 1/s."""
+    """episode time cap, s (the scripted controller resolves its 12 parts in about 45 s)."""
+    arrival_rate: float = 0.5
+    """Poisson arrival rate of parts on the belt, 1/s: above what the arm can take (about
+    0.27/s), so the infeed never starves the cell and throughput measures the controller
+    (the article's 0.2/s left the arm waiting; docs/objectives.md)."""
     min_spacing: float = 0.2
     """minimum distance between consecutive parts on the belt, m."""
     belt_variation: float = 0.10
@@ -64,12 +67,18 @@ class CellConfig:
     """std of measured part yaw, degrees."""
     person_enabled: bool = True
     """whether a person walks into the cell."""
-    person_mean_interval: float = 25.0
-    """mean time between the person's visits, s."""
+    person_first_visit: tuple[float, float] = (2.0, 10.0)
+    """range of the start of the person's first visit, s (every episode has one)."""
+    person_gap: tuple[float, float] = (15.0, 25.0)
+    """range of the time from the end of one visit to the start of the next, s."""
     sleep: bool = True
     """let MuJoCo put resting parts to sleep (a pure speed-up)."""
-    safety_filter: bool = False
-    """apply speed-and-separation monitoring inside the cell (the service always does)."""
+    safety_filter: bool = True
+    """speed-and-separation monitoring inside the cell (sim_client.safety); on everywhere the
+    project runs a policy, off only for tests of the raw cell."""
+    decision_ticks: int = 5
+    """control ticks per policy decision: the policy acts every 0.25 s and its action is held
+    in between, in training, evaluation and the service alike (sim_client.control)."""
     scales: ObjectiveScales = field(default_factory=ObjectiveScales)
 
     @property

@@ -12,7 +12,7 @@ tracks; the cell keeps the ground truth for the KPIs.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Final
 
 import numpy as np
@@ -61,6 +61,15 @@ APPROACH_MARGIN: Final = 0.15
 DESCEND_ACCEL: Final = 3.0
 #: Proportional gain of the conveyor-tracking servo, 1/s.
 TRACK_GAIN: Final = 6.0
+#: A part with another tracked part closer than this (centre to centre, m) is not
+#: picked: the open fingers would land on the neighbour.
+CROWDED: Final = 0.095
+#: The jaws close once they are this close over the tracked part, m.
+ALIGN_TOL: Final = 0.0025
+#: Longest a grasp may take before it counts as failed, s (a good one takes 0.2-0.3 s).
+GRASP_TIMEOUT: Final = 1.0
+#: Height kept above the grasp height while the jaws are not over the part, m.
+UNALIGNED_LIFT: Final = 0.006
 
 
 @dataclass
@@ -75,7 +84,9 @@ class Settings:
 
     @classmethod
     def from_physical(cls, phys: Vec) -> Settings:
-        return cls(phys[:6].copy(), float(phys[6]), float(phys[7]), float(phys[8]), float(phys[9]))
+        """From physical set points in layout.ACTION_FIELDS order (one speed for all joints)."""
+        s, grip, belt, clearance, dwell = (float(v) for v in phys)
+        return cls(np.full(6, s), grip, belt, clearance, dwell)
 
 
 @dataclass
@@ -107,6 +118,7 @@ class Command:
     belt_hold: bool = False  # stop the belt: a part would leave the pick window untaken
     velocity_mode: bool = False  # track qd_target with a velocity-interface trajectory
     min_duration: float = 0.0  # arrive no earlier than this (meeting a moving part)
+    settings: Settings | None = None  # the set points in force this tick (some are held; see tick)
 
 
 @dataclass
@@ -137,6 +149,7 @@ class _Job:
     z_progress: float = 0.0  # s along the descent profile
     z_from: float = 0.0
     z_dur: float = 0.0
+    settings: Settings | None = None  # the per-part set points, chosen when the job starts
 
 
 def _min_jerk(z0: float, z1: float, tau: float, duration: float) -> tuple[float, float]:
@@ -168,6 +181,9 @@ class PickPlaceController:
         self.ticks_in_phase = 0
         self.holding = False
         self._q_last = self.q_ready.copy()
+        self._phase_speed: Vec | None = None
+        self._speed_phase = ""
+        self._scale = 1.0
 
     # --- kinematic helpers -------------------------------------------------------
     def _ik(self, pos: Vec, yaw: float, q_ref: Vec) -> Vec:
@@ -227,13 +243,57 @@ class PickPlaceController:
                 travel = min(travel, s.belt_speed * s.belt_speed / (2 * BELT_DECEL))
             if y + travel > Y_PICK_MAX or y < Y_TRACK_MIN:
                 continue
+            if self._crowded(i, tr, s):
+                continue
             if y > best_y:
                 best, best_y = i, y
         return best
 
+    @staticmethod
+    def _crowded(i: int, tr: Track, s: Sensed) -> bool:
+        """Another tracked part so close to this one that the open fingers would land on it."""
+        x, y = tr.position(s.belt_travel)
+        for j, other in s.tracks.items():
+            if j == i or other.n < MIN_TRACK_SAMPLES:
+                continue
+            ox, oy = other.position(s.belt_travel)
+            if math.hypot(ox - x, oy - y) < CROWDED:
+                return True
+        return False
+
     # --- the tick ----------------------------------------------------------------
-    def tick(self, s: Sensed, cfg: Settings, interp: JointInterpolator, stop: bool) -> tuple[Command, Events]:
+    def in_force(self, cfg: Settings) -> Settings:
+        """The set points this tick: the policy's, except what a job or a contact phase holds.
+
+        Grip force, clearance and release dwell are chosen per
+        part, when the arm commits to it, and held for its whole cycle; the speed is
+        held through each contact phase. A policy may change its action every
+        decision, but never in the middle of a grasp or a placement.
+        """
+        job = self.job
+        eff = cfg
+        if job is not None and job.settings is not None:
+            held = job.settings
+            eff = replace(
+                cfg,
+                grip_force=held.grip_force,
+                clearance=held.clearance,
+                dwell=held.dwell,
+            )
+        if self._phase_speed is None or self._speed_phase != self.phase:
+            self._phase_speed, self._speed_phase = eff.speed.copy(), self.phase
+        return replace(eff, speed=self._phase_speed)
+
+    def tick(
+        self, s: Sensed, cfg: Settings, interp: JointInterpolator, stop: bool, speed_scale: float = 1.0
+    ) -> tuple[Command, Events]:
+        """One control tick; the returned command carries the set points in force (`in_force`).
+
+        `speed_scale` is the safety filter's reduction of the speed limit: the
+        controller plans its moves (meeting times, the descent profile) with it.
+        """
         ev = Events()
+        self._scale = speed_scale
         if stop:
             if self.phase != "stopped":
                 self.stopped_from = self.phase
@@ -241,6 +301,7 @@ class PickPlaceController:
             cmd = self._hold(s, brake=True)
             # The line stop keeps watching: parts must not run off while the arm is stopped.
             cmd.belt_hold = self.holding = self._belt_hold(s)
+            cmd.settings = self.in_force(cfg)
             return cmd, ev
         if self.phase == "stopped":
             self.phase = self.stopped_from or "idle"
@@ -249,15 +310,21 @@ class PickPlaceController:
         try:
             cmd = self._step(s, cfg, interp, ev)
         except ValueError:
-            # A target out of reach: drop this attempt and go back to the ready pose;
-            # the part stays eligible while it is inside the pick window.
-            self.job = None
-            self.phase = "idle"
-            cmd = self._goto(self.q_ready, s)
+            # A target out of reach: drop this attempt; the part stays eligible while
+            # it is inside the pick window.
+            cmd = self._abort(s)
         self._q_last = cmd.q_target
         self.ticks_in_phase = 0 if self.phase != before else self.ticks_in_phase + 1
         cmd.belt_hold = self.holding = self._belt_hold(s)
+        cmd.settings = self.in_force(cfg)
         return cmd, ev
+
+    def _abort(self, s: Sensed) -> Command:
+        """The one way out of a pick: forget the job, open the jaws, go back to the ready pose."""
+        self.job = None
+        self.phase = "idle"
+        self.jaw_target = OPEN_WIDTH
+        return self._goto(self.q_ready, s)
 
     def _belt_hold(self, s: Sensed) -> bool:
         """Line-stop logic: hold the belt while an untaken part would run out of the window.
@@ -265,10 +332,17 @@ class PickPlaceController:
         The belt stops within v^2 / (2 a) at its 0.5 m/s^2 ramp; a part the arm is
         already gripping or lifting does not count.
         """
+        if self.phase == "grasp" and self.holding:
+            # The jaws are closing on a part the belt was held for: keep it still until
+            # it is lifted. Restarting now moves the part under the closing jaws, which
+            # the tracking servo follows a tick late (1-3 mm of grasp offset).
+            return True
         stop_dist = s.belt_speed * s.belt_speed / (2 * BELT_DECEL) + HOLD_MARGIN
         taking = self.job.part if self.job is not None and self.phase in ("grasp", "lift") else None
         for i, tr in s.tracks.items():
-            if i == taking or tr.n < MIN_TRACK_SAMPLES:
+            if i == taking or tr.n < MIN_TRACK_SAMPLES or self._crowded(i, tr, s):
+                # A crowded part is never picked (see _choose): holding the belt for it
+                # would hold it for good. It runs off and counts as missed.
                 continue
             y = tr.position(s.belt_travel)[1]
             if y <= Y_PICK_MAX and y + stop_dist > Y_PICK_MAX:
@@ -307,140 +381,186 @@ class PickPlaceController:
         brake = np.sqrt(0.5 * ACCEL_LIMIT * s * np.abs(err))
         pull = np.sign(err) * np.minimum(TRACK_GAIN * np.abs(err), brake)
         qd = qd_belt + np.clip(pull, -0.8 * vmax, 0.8 * vmax)
+        # Scale the whole joint velocity, not each joint on its own: clipping one joint
+        # bends the Cartesian direction, and under a reduced speed that took the finger
+        # tips down into the belt while the arm fell behind a part.
+        over = float(np.max(np.abs(qd) / (0.95 * vmax)))
+        if over > 1.0:
+            qd = qd / over
         return q, qd
 
-    def _step(self, s: Sensed, cfg: Settings, interp: JointInterpolator, ev: Events) -> Command:
+    def _step(self, s: Sensed, policy_cfg: Settings, interp: JointInterpolator, ev: Events) -> Command:
         # `remaining` belongs to the target planned last tick: only trust it once the
         # current phase has planned its own target.
         remaining = interp.remaining if self.ticks_in_phase > 0 else math.inf
-        job = self.job
+        held = self.in_force(policy_cfg)
+        cfg = replace(held, speed=held.speed * self._scale)
         if self.phase == "idle":
-            part = self._choose(s)
-            if part is None:
-                return self._goto(self.q_ready, s)
-            tr = s.tracks[part]
-            dims = tr.dims
-            period = specs.OBJECT_TYPES[classify(dims)].symmetry
-            x, y = tr.position(s.belt_travel)
-            hover = np.array([x, max(y, Y_PICK_MIN), self.hover_z(dims[2], cfg.clearance)])
-            yaw = self._tool_yaw(tr.yaw, period, s.q_setpoint, hover)
-            self.job = job = _Job(part, yaw, dims.copy(), s.t)
-            self.jaw_target = min(specs.JAW_STROKE, min(dims[0], dims[1]) + JAW_MARGIN)
-            self.phase = "approach"
-            ev.cycle_started = True
-        assert job is not None
-
+            started = self._start_job(s, cfg, ev)
+            if started is not None:
+                return started
         if self.phase == "approach":
             first = self._choose(s)
-            if first is not None and first != job.part:
+            assert self.job is not None
+            if first is not None and first != self.job.part:
                 # A part further down the belt would run out first: take that one.
-                self.job = None
-                self.phase = "idle"
-                return self._step(s, cfg, interp, ev)
+                self._abort(s)
+                return self._step(s, policy_cfg, interp, ev)
         if self.phase in ("approach", "descend", "grasp"):
-            tracked = s.tracks.get(job.part)
-            if tracked is None:
-                # The part left the belt (picked up by accident, knocked off): give up.
-                self.job = None
-                self.phase = "idle"
-                return self._goto(self.q_ready, s)
-            tr = tracked
-            job.dims = tr.dims.copy()
-            x, y = tr.position(s.belt_travel)
-            gz = self.grasp_z(job.dims[2])
-            z = self.hover_z(job.dims[2], cfg.clearance) if self.phase == "approach" else gz
-            here = np.array([x, y, z])
-            velocity_mode = self.phase != "approach"
-            min_duration = 0.0
-            if self.phase == "approach":
-                if job.lead <= 0.0 and s.t - job.started < self.ctrl_dt:
-                    job.lead = self._meeting_time(here, job.yaw, s.belt_speed, cfg.speed, interp, s.q_setpoint)
-                # Hover still just downstream of where the part will be when the arm
-                # arrives; the point stays put as the part rides towards it. The offset
-                # v / K is where the tracking servo starts from rest without lagging.
-                job.lead = max(0.0, job.lead - self.ctrl_dt)
-                lead_in = s.belt_speed / TRACK_GAIN
-                meet = here + np.array([0.0, s.belt_speed * job.lead + lead_in, 0.0])
-                meet[1] = max(meet[1], Y_PICK_MIN)
-                q = self._ik(meet, job.yaw, s.q_setpoint)
-                qd = np.zeros(6)
-            else:
-                # Line up over the part at hover height first (with hysteresis, so a
-                # wobble of the estimate does not bounce the jaws), then go down along
-                # a minimum-jerk height profile that ends at rest on the grasp height.
-                # The profile only advances while the jaws are over the part; if the
-                # part gets away it pauses, and backs up when far off.
-                off = float(np.hypot(s.tcp_pos[0] - x, s.tcp_pos[1] - y))
-                job.aligned = (job.aligned and off < 0.006) or off < 0.004
-                if job.z_dur <= 0.0:
-                    job.z_from = self.hover_z(job.dims[2], cfg.clearance)
-                    # Peak acceleration of the profile, 5.77 dz / T^2, kept to DESCEND_ACCEL s.
-                    sc = float(np.clip(np.mean(cfg.speed[:3]), 0.1, 1.0))
-                    job.z_dur = max(0.15, math.sqrt(5.77 * abs(job.z_from - gz) / (DESCEND_ACCEL * sc)))
-                if self.phase == "descend":
-                    if job.aligned:
-                        job.z_progress = min(job.z_dur, job.z_progress + self.ctrl_dt)
-                    elif off > 0.012:
-                        job.z_progress = max(0.0, job.z_progress - self.ctrl_dt)
-                zt, vz = _min_jerk(job.z_from, gz, job.z_progress / job.z_dur, job.z_dur)
-                if not job.aligned:
-                    vz = 0.0
-                # Feed-forward of the target's own velocity, plus a pull on the error
-                # between where the target and the set point will be at the tick's end.
-                ahead = np.array([x, y + s.belt_speed * self.ctrl_dt, zt])
-                q, qd = self._servo(ahead, job.yaw, s.belt_speed, cfg.speed, s, vz)
-            if y > Y_PICK_MAX + 0.02:
-                # It ran out of the pick window: let it go.
-                self.job = None
-                self.phase = "idle"
-                self.jaw_target = OPEN_WIDTH
-                return self._goto(self.q_ready, s)
-            err_xy = float(np.hypot(s.tcp_pos[0] - x, s.tcp_pos[1] - y))
-            err_z = abs(float(s.tcp_pos[2]) - z)
-            if self.phase == "approach":
-                upstream = float(s.tcp_pos[1]) - y
-                settled = remaining < 2 * self.ctrl_dt  # the wrist has turned to the part's yaw too
-                if settled and upstream < s.belt_speed / TRACK_GAIN + 0.005 and abs(float(s.tcp_pos[0]) - x) < 0.015:
-                    self.phase = "descend"
-            elif self.phase == "descend" and job.z_progress >= job.z_dur and err_xy < 0.0025 and err_z < 0.002:
-                self.phase = "grasp"
-                self.jaw_target = -0.06  # squeeze: the servo saturates at the grip force
-            elif self.phase == "grasp":
-                width = min(job.dims[0], job.dims[1])
-                closed_on_part = s.jaw_opening < width + 0.004
-                if s.jaw_opening < max(width - 0.008, 0.004):
-                    ev.grasp_failed = job.part
-                    self.jaw_target = min(specs.JAW_STROKE, width + JAW_MARGIN)
-                    self.phase = "descend"
-                    job.z_progress, job.aligned, job.stable_ticks = 0.0, False, 0
-                elif closed_on_part and abs(s.jaw_speed) < 0.002 and s.jaw_force > 0.7 * cfg.grip_force:
-                    job.stable_ticks += 1
-                    if job.stable_ticks >= 2:
-                        self.phase = "lift"
-                        pred = classify(job.dims)
-                        job.station = station_of(pred)
-                        job.slot = self.occupancy[job.station]
-                        ev.classified = (job.part, pred)
-                        # Lift straight up to the transport height, where the part's bottom
-                        # clears, by the clearance, the parts still on the belt and those on
-                        # any station (the way to a rear table passes over a front one).
-                        on_belt = max((float(t.dims[2]) for i, t in s.tracks.items() if i != job.part), default=0.0)
-                        obstacle = max(on_belt, *self.station_height.values())
-                        job.lift_target = s.tcp_pos + np.array([0.0, 0.5 * s.belt_speed * 0.4, 0.0])
-                        job.lift_target[2] = gz + cfg.clearance + obstacle
-            rate = CLOSE_SPEED if self.phase == "grasp" else OPEN_SPEED
-            return Command(
-                q, qd, self.jaw_target, rate, self.phase, velocity_mode=velocity_mode, min_duration=min_duration
-            )
+            return self._pick(s, cfg, interp, ev, remaining)
+        return self._place(s, cfg, ev, remaining)
 
+    def _start_job(self, s: Sensed, cfg: Settings, ev: Events) -> Command | None:
+        """From idle: commit to the part to take next, or wait at the ready pose (returned)."""
+        part = self._choose(s)
+        if part is None:
+            return self._goto(self.q_ready, s)
+        tr = s.tracks[part]
+        dims = tr.dims
+        period = specs.OBJECT_TYPES[classify(dims)].symmetry
+        x, y = tr.position(s.belt_travel)
+        hover = np.array([x, max(y, Y_PICK_MIN), self.hover_z(dims[2], cfg.clearance)])
+        yaw = self._tool_yaw(tr.yaw, period, s.q_setpoint, hover)
+        self.job = _Job(part, yaw, dims.copy(), s.t, settings=replace(cfg))
+        self.jaw_target = min(specs.JAW_STROKE, min(dims[0], dims[1]) + JAW_MARGIN)
+        self.phase = "approach"
+        ev.cycle_started = True
+        return None
+
+    def _pick(self, s: Sensed, cfg: Settings, interp: JointInterpolator, ev: Events, remaining: float) -> Command:
+        """Approach, descend and grasp: conveyor tracking of the part being taken."""
+        job = self.job
+        assert job is not None
+        tracked = s.tracks.get(job.part)
+        if tracked is None:
+            # The part left the belt (picked up by accident, knocked off): give up.
+            return self._abort(s)
+        job.dims = tracked.dims.copy()
+        x, y = tracked.position(s.belt_travel)
+        gz = self.grasp_z(job.dims[2])
+        z = self.hover_z(job.dims[2], cfg.clearance) if self.phase == "approach" else gz
+        here = np.array([x, y, z])
+        velocity_mode = self.phase != "approach"
+        if self.phase == "approach":
+            q, qd = self._approach_target(s, cfg, interp, here), np.zeros(6)
+        else:
+            q, qd = self._descend_target(s, cfg, x, y, gz)
+        if y > Y_PICK_MAX + 0.02:
+            # It ran out of the pick window: let it go.
+            return self._abort(s)
+        err_xy = float(np.hypot(s.tcp_pos[0] - x, s.tcp_pos[1] - y))
+        err_z = abs(float(s.tcp_pos[2]) - z)
+        if self.phase == "approach":
+            upstream = float(s.tcp_pos[1]) - y
+            settled = remaining < 2 * self.ctrl_dt  # the wrist has turned to the part's yaw too
+            if settled and upstream < s.belt_speed / TRACK_GAIN + 0.005 and abs(float(s.tcp_pos[0]) - x) < 0.015:
+                self.phase = "descend"
+        elif self.phase == "descend" and job.z_progress >= job.z_dur and err_xy < ALIGN_TOL and err_z < 0.002:
+            self.phase = "grasp"
+            self.jaw_target = -0.06  # squeeze: the servo saturates at the grip force
+        elif self.phase == "grasp":
+            aborted = self._grasp(s, cfg, ev, gz)
+            if aborted is not None:
+                return aborted
+        rate = CLOSE_SPEED if self.phase == "grasp" else OPEN_SPEED
+        return Command(q, qd, self.jaw_target, rate, self.phase, velocity_mode=velocity_mode)
+
+    def _approach_target(self, s: Sensed, cfg: Settings, interp: JointInterpolator, here: Vec) -> Vec:
+        """Hover point just downstream of where the part will be when the arm arrives."""
+        job = self.job
+        assert job is not None
+        if job.lead <= 0.0 and s.t - job.started < self.ctrl_dt:
+            job.lead = self._meeting_time(here, job.yaw, s.belt_speed, cfg.speed, interp, s.q_setpoint)
+        # The point stays put as the part rides towards it. The offset v / K is where
+        # the tracking servo starts from rest without lagging.
+        job.lead = max(0.0, job.lead - self.ctrl_dt)
+        lead_in = s.belt_speed / TRACK_GAIN
+        meet = here + np.array([0.0, s.belt_speed * job.lead + lead_in, 0.0])
+        meet[1] = max(meet[1], Y_PICK_MIN)
+        return self._ik(meet, job.yaw, s.q_setpoint)
+
+    def _descend_target(self, s: Sensed, cfg: Settings, x: float, y: float, gz: float) -> tuple[Vec, Vec]:
+        """Track the part down onto the grasp height along a minimum-jerk height profile.
+
+        Line up over the part at hover height first (with hysteresis, so a wobble of
+        the estimate does not bounce the jaws). The profile only advances while the
+        jaws are over the part; if the part gets away it pauses, and backs up when
+        far off.
+        """
+        job = self.job
+        assert job is not None
+        off = float(np.hypot(s.tcp_pos[0] - x, s.tcp_pos[1] - y))
+        job.aligned = (job.aligned and off < 0.006) or off < 0.004
+        if job.z_dur <= 0.0:
+            job.z_from = self.hover_z(job.dims[2], cfg.clearance)
+            # Peak acceleration of the profile, 5.77 dz / T^2, kept to DESCEND_ACCEL s.
+            sc = float(np.clip(np.mean(cfg.speed[:3]), 0.1, 1.0))
+            job.z_dur = max(0.15, math.sqrt(5.77 * abs(job.z_from - gz) / (DESCEND_ACCEL * sc)))
+        if self.phase == "descend":
+            if job.aligned:
+                job.z_progress = min(job.z_dur, job.z_progress + self.ctrl_dt)
+            elif off > 0.012:
+                job.z_progress = max(0.0, job.z_progress - self.ctrl_dt)
+        zt, vz = _min_jerk(job.z_from, gz, job.z_progress / job.z_dur, job.z_dur)
+        if not job.aligned:
+            # Off the part: stop going down, and keep the finger tips clear of the belt
+            # while the servo pulls back over it (a lagging servo would dip them).
+            vz = 0.0
+            zt = max(zt, gz + UNALIGNED_LIFT)
+        if off > 0.012 and float(s.tcp_pos[2]) < zt - 0.005:
+            # Lost the part low down (the arm fell behind it, say under a reduced
+            # speed): rise straight up first, then catch up at the profile's height.
+            up = np.array([float(s.tcp_pos[0]), float(s.tcp_pos[1]), zt])
+            return self._servo(up, job.yaw, 0.0, cfg.speed, s)
+        # Feed-forward of the target's own velocity, plus a pull on the error between
+        # where the target and the set point will be at the tick's end.
+        ahead = np.array([x, y + s.belt_speed * self.ctrl_dt, zt])
+        return self._servo(ahead, job.yaw, s.belt_speed, cfg.speed, s, vz)
+
+    def _grasp(self, s: Sensed, cfg: Settings, ev: Events, gz: float) -> Command | None:
+        """Close on the part: retry the descent if the jaws closed on nothing, lift once the grip holds.
+
+        Returns the command of an abandoned attempt, None otherwise.
+        """
+        job = self.job
+        assert job is not None
+        width = min(job.dims[0], job.dims[1])
+        closed_on_part = s.jaw_opening < width + 0.004
+        if self.ticks_in_phase * self.ctrl_dt > GRASP_TIMEOUT:
+            # The jaws stalled on the part's edges (it turned under them): give up this
+            # attempt; the part stays on the belt and is taken afresh, yaw and all.
+            ev.grasp_failed = job.part
+            return self._abort(s)
+        if s.jaw_opening < max(width - 0.008, 0.004):
+            ev.grasp_failed = job.part
+            self.jaw_target = min(specs.JAW_STROKE, width + JAW_MARGIN)
+            self.phase = "descend"
+            job.z_progress, job.aligned, job.stable_ticks = 0.0, False, 0
+        elif closed_on_part and abs(s.jaw_speed) < 0.002 and s.jaw_force > 0.7 * cfg.grip_force:
+            job.stable_ticks += 1
+            if job.stable_ticks >= 2:
+                self.phase = "lift"
+                pred = classify(job.dims)
+                job.station = station_of(pred)
+                job.slot = self.occupancy[job.station]
+                ev.classified = (job.part, pred)
+                # Lift straight up to the transport height, where the part's bottom
+                # clears, by the clearance, the parts still on the belt and those on
+                # any station (the way to a rear table passes over a front one).
+                on_belt = max((float(t.dims[2]) for i, t in s.tracks.items() if i != job.part), default=0.0)
+                obstacle = max(on_belt, *self.station_height.values())
+                job.lift_target = s.tcp_pos + np.array([0.0, 0.5 * s.belt_speed * 0.4, 0.0])
+                job.lift_target[2] = gz + cfg.clearance + obstacle
+        return None
+
+    def _place(self, s: Sensed, cfg: Settings, ev: Events, remaining: float) -> Command:
+        """Lift, transport, lower, release and retreat with the part in the jaws."""
+        job = self.job
+        assert job is not None
         width = min(job.dims[0], job.dims[1])
         if self.phase in ("lift", "transport", "lower") and s.jaw_opening < max(width - 0.008, 0.004):
-            # The part slipped out of the jaws: open, go home, leave it to the KPIs.
-            self.job = None
-            self.phase = "idle"
-            self.jaw_target = OPEN_WIDTH
-            return self._goto(self.q_ready, s)
-
+            # The part slipped out of the jaws: leave it to the KPIs.
+            return self._abort(s)
         gz = self.grasp_z(job.dims[2])
         sx, sy = specs.station_slot(job.station, job.slot) if job.station else (0.0, 0.0)
         place = np.array([sx, sy, gz + PLACE_GAP])
@@ -449,7 +569,7 @@ class PickPlaceController:
         # Arrive over the slot no lower than the transport height, so the path never dips.
         above[2] = max(above[2], float(job.lift_target[2]))
         clear = np.array([sx, sy, self.hover_z(job.dims[2], cfg.clearance) + PLACE_GAP])
-
+        rate = CLOSE_SPEED
         if self.phase == "lift":
             q = self._ik(job.lift_target, job.yaw, s.q_setpoint)
             if remaining < 1.5 * self.ctrl_dt:
@@ -457,14 +577,12 @@ class PickPlaceController:
                 # Set down with the jaws along y whatever the part's symmetry: the slot
                 # rows leave room for the open fingers only in that direction.
                 job.yaw = self._tool_yaw(specs.PLACE_YAW, math.pi, s.q_setpoint, above)
-            return Command(q, np.zeros(6), self.jaw_target, CLOSE_SPEED, self.phase)
-        if self.phase == "transport":
+        elif self.phase == "transport":
             q = self._ik(above, job.yaw, s.q_setpoint)
             if remaining < 1.5 * self.ctrl_dt:
                 self.phase = "lower"
                 job.dwell_left = -1.0
-            return Command(q, np.zeros(6), self.jaw_target, CLOSE_SPEED, self.phase)
-        if self.phase == "lower":
+        elif self.phase == "lower":
             q = self._ik(place, job.yaw, s.q_setpoint)
             if remaining < 0.5 * self.ctrl_dt:
                 if job.dwell_left < 0:
@@ -475,18 +593,17 @@ class PickPlaceController:
                     self.jaw_target = min(specs.JAW_STROKE, width + JAW_MARGIN)
                     self.occupancy[job.station] += 1
                     self.station_height[job.station] = max(self.station_height[job.station], float(job.dims[2]))
-            return Command(q, np.zeros(6), self.jaw_target, CLOSE_SPEED, self.phase)
-        if self.phase == "release":
-            q = self._ik(place, job.yaw, s.q_setpoint)
+        elif self.phase == "release":
+            q, rate = self._ik(place, job.yaw, s.q_setpoint), OPEN_SPEED
             if s.jaw_opening >= width + 0.008:
                 self.phase = "retreat"
                 ev.cycle_time = s.t - job.started
                 ev.released = (job.part, job.station, job.slot)
-            return Command(q, np.zeros(6), self.jaw_target, OPEN_SPEED, self.phase)
-        if self.phase == "retreat":
-            q = self._ik(clear, job.yaw, s.q_setpoint)
+        elif self.phase == "retreat":
+            q, rate = self._ik(clear, job.yaw, s.q_setpoint), OPEN_SPEED
             if remaining < 1.5 * self.ctrl_dt:
                 self.job = None
                 self.phase = "idle"
-            return Command(q, np.zeros(6), self.jaw_target, OPEN_SPEED, self.phase)
-        raise AssertionError(f"unknown phase {self.phase}")
+        else:
+            raise AssertionError(f"unknown phase {self.phase}")
+        return Command(q, np.zeros(6), self.jaw_target, rate, self.phase)

@@ -42,6 +42,8 @@ class KpiAccumulator:
     min_separation: float = math.inf
     separation_penalty: float = 0.0
     speed_penalty: float = 0.0
+    exposure_s: float = 0.0
+    exposure_speed: float = 0.0
     collisions: int = 0
     collision_kinds: dict[str, int] = field(default_factory=dict)
     classified: int = 0
@@ -63,7 +65,11 @@ class KpiAccumulator:
         return self.accel_integral + self.jerk_integral + self.torque_integral
 
     def safety_cost(self, scales: ObjectiveScales) -> float:
-        return self.separation_penalty + self.speed_penalty + scales.collision_penalty * self.collisions
+        """Risk per second of exposure, plus the collisions (docs/objectives.md)."""
+        per_s = 0.0
+        if self.exposure_s > 0:
+            per_s = (self.exposure_speed + self.speed_penalty + self.separation_penalty) / self.exposure_s
+        return per_s + scales.collision_penalty * self.collisions
 
     def scores(self, s: ObjectiveScales) -> NDArray[np.float64]:
         """The six objective scores in [0, 1], higher is better, in OBJECTIVES order."""
@@ -120,6 +126,8 @@ class KpiAccumulator:
             "min_separation_m": None if math.isinf(self.min_separation) else self.min_separation,
             "separation_penalty": self.separation_penalty,
             "speed_penalty": self.speed_penalty,
+            "exposure_s": self.exposure_s,
+            "exposure_tcp_speed_ratio": self.exposure_speed / self.exposure_s if self.exposure_s > 0 else None,
             "collisions": self.collisions,
             "collision_kinds": dict(self.collision_kinds),
             "classification_accuracy": self.classified_ok / self.classified if self.classified else None,

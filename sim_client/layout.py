@@ -109,6 +109,7 @@ OBSERVATION: Final = Layout(
         Field("target_dims", 3, "m", 0.0, 0.15, "noisy L, W, H of the target part"),
         Field("target_valid", 1, "1", 0.0, 1.0, "1 when a target part is tracked"),
         Field("belt_speed", 1, "m/s", 0.0, 0.6, "measured conveyor speed"),
+        Field("belt_queue", 1, "1", 0.0, 1.0, "parts tracked on the belt / 5 (clipped)"),
         Field("station_occupancy", 4, "1", 0.0, 1.0, "parts on each station / capacity"),
         Field("person_separation", 1, "m", 0.0, 3.0, "nearest person to any arm link"),
         Field("person_radius", 1, "m", 0.0, 3.0, "nearest person to the base axis"),
@@ -122,7 +123,14 @@ OBSERVATION: Final = Layout(
 
 @dataclass(frozen=True)
 class ActionField:
-    """One element of the 10-D action: [-1, 1] maps linearly onto [low, high]."""
+    """One element of the action: [-1, 1] maps linearly onto [low, high].
+
+    One speed for all six joints, not one per joint: the controller's Cartesian
+    moves (tracking a part on the belt, lowering onto a table) stay straight only
+    if the joints slow down together. With six independent limits a slow wrist
+    bent the descent into the belt: 25 % of episodes with random constant
+    settings collided, and 94 % with settings changing every 0.25 s.
+    """
 
     name: str
     unit: str
@@ -132,13 +140,10 @@ class ActionField:
 
 
 ACTION_FIELDS: Final = (
-    *(
-        ActionField(f"speed_{j}", "1", 0.1, 1.0, f"velocity limit of joint {j} / 180 deg/s")
-        for j in ("shoulder_pan", "shoulder_lift", "elbow", "wrist_1", "wrist_2", "wrist_3")
-    ),
+    ActionField("speed", "1", 0.3, 1.0, "joint speed limit / 180 deg/s, all six joints alike"),
     ActionField("grip_force", "N", *specs.GRIP_FORCE_RANGE, "jaw force limit"),
     ActionField("belt_speed", "m/s", 0.1, 0.5, "conveyor speed set point"),
-    ActionField("clearance", "m", 0.02, 0.15, "approach height above pick and place"),
+    ActionField("clearance", "m", 0.035, 0.15, "approach height above pick and place"),
     ActionField("release_dwell", "s", 0.0, 0.5, "settle time before the jaws open"),
 )
 ACTION: Final = Layout(

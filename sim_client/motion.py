@@ -52,23 +52,27 @@ class JointInterpolator:
         self.acc = np.zeros(self.n_dof)
         self.remaining = 0.0
 
-    def plan(self, target_pos: Vec, target_vel: Vec, speed: Vec, min_duration: float = 0.0) -> float:
+    def plan(
+        self, target_pos: Vec, target_vel: Vec, speed: Vec, min_duration: float = 0.0, accel: Vec | None = None
+    ) -> float:
         """Plan from the current set point; returns the time to reach the target.
 
         `min_duration` stretches the trajectory so that it arrives no earlier,
-        which is how the arm meets a moving part at the part's own time.
+        which is how the arm meets a moving part at the part's own time. `accel`
+        overrides the acceleration and jerk scale (by default they follow `speed`):
+        a safety filter lowers the speed limit but brakes with the full limits.
         """
         self._inp.minimum_duration = min_duration if min_duration > 0 else None
         try:
-            return self._calculate(target_pos, target_vel, speed, self._traj, commit=True)
+            return self._calculate(target_pos, target_vel, speed, self._traj, commit=True, accel=accel)
         finally:
             self._inp.minimum_duration = None
 
-    def plan_velocity(self, target_vel: Vec, speed: Vec) -> float:
+    def plan_velocity(self, target_vel: Vec, speed: Vec, accel: Vec | None = None) -> float:
         """Plan towards a joint velocity (velocity interface): used to track moving parts."""
         self._inp.control_interface = ruckig.ControlInterface.Velocity
         try:
-            return self._calculate(self.pos, target_vel, speed, self._traj, commit=True)
+            return self._calculate(self.pos, target_vel, speed, self._traj, commit=True, accel=accel)
         finally:
             self._inp.control_interface = ruckig.ControlInterface.Position
 
@@ -76,12 +80,20 @@ class JointInterpolator:
         """Time the trajectory to this target would take, without committing to it."""
         return self._calculate(target_pos, target_vel, speed, self._probe, commit=False)
 
-    def _calculate(self, target_pos: Vec, target_vel: Vec, speed: Vec, traj: ruckig.Trajectory, commit: bool) -> float:
+    def _calculate(
+        self,
+        target_pos: Vec,
+        target_vel: Vec,
+        speed: Vec,
+        traj: ruckig.Trajectory,
+        commit: bool,
+        accel: Vec | None = None,
+    ) -> float:
         s = np.clip(speed, 0.01, 1.0)
         # Acceleration and jerk follow s over the policy's range (s >= 0.1); below it
-        # only the velocity shrinks (a safety filter's reduced speed), which keeps
-        # Ruckig's durations within its numerical range.
-        sa = np.maximum(s, MIN_TIME_SCALE)
+        # only the velocity shrinks, which keeps Ruckig's durations within its
+        # numerical range.
+        sa = np.maximum(s, MIN_TIME_SCALE) if accel is None else np.clip(accel, MIN_TIME_SCALE, 1.0)
         vmax = s * specs.JOINT_SPEED_LIMIT
         inp = self._inp
         inp.current_position = self.pos.tolist()

@@ -1,8 +1,10 @@
 """A person who walks into the cell through the access gate at random times.
 
-Visits follow a Poisson process. Each visit walks from outside the barrier to
-a random stopping point behind the robot in the collaborative zone (0.55 m to
-1.0 m from the base), waits, and walks out.
+The first visit starts early in every episode, later ones after a random gap,
+so every episode exposes the controller to a person (the safety objective is
+scored per second of that exposure). Each visit walks from outside the barrier
+to a random stopping point behind the robot in the collaborative zone (0.55 m
+to 1.0 m from the base), waits, and walks out.
 """
 
 from __future__ import annotations
@@ -55,16 +57,18 @@ class Visit:
         return GATE + (OUTSIDE - GATE) * min(1.0, s / t1)
 
 
-def schedule(rng: np.random.Generator, mean_interval: float, horizon: float) -> list[Visit]:
-    """Poisson visits over [0, horizon); visits never overlap."""
+def schedule(
+    rng: np.random.Generator, first: tuple[float, float], gap: tuple[float, float], horizon: float
+) -> list[Visit]:
+    """Visits over [0, horizon): the first starts in `first`, each next `gap` after the last ends."""
     visits: list[Visit] = []
-    t = float(rng.exponential(mean_interval))
+    t = float(rng.uniform(*first))
     while t < horizon:
         radius = float(rng.uniform(0.55, 1.0))
         angle = math.pi + float(rng.uniform(-0.35, 0.35))
-        v = Visit(t, (radius * math.cos(angle), radius * math.sin(angle)), float(rng.uniform(2.0, 6.0)))
+        v = Visit(t, (radius * math.cos(angle), radius * math.sin(angle)), float(rng.uniform(3.0, 5.0)))
         visits.append(v)
-        t = v.end + float(rng.exponential(mean_interval))
+        t = v.end + float(rng.uniform(*gap))
     return visits
 
 

@@ -5,19 +5,16 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from sim_client.cell import Cell
+from sim_client.control import DeployedPolicy, Policy
 from sim_client.kpis import score_dict
 
-
-class Policy(Protocol):
-    """Anything that maps an observation to a [-1, 1] action."""
-
-    def act(self, obs: NDArray[np.float32]) -> NDArray[np.float32]: ...
+__all__ = ["EpisodeResult", "Policy", "aggregate", "run_episode"]
 
 
 @dataclass(frozen=True)
@@ -39,18 +36,10 @@ class EpisodeResult:
 
 
 def run_episode(cell: Cell, policy: Policy, seed: int, weights: NDArray[np.float64] | None = None) -> EpisodeResult:
-    """One episode from reset to termination or the time cap."""
-    cell.reset(seed, weights)
+    """One episode from reset to termination or the time cap, with the policy deciding as deployed."""
     t0 = time.perf_counter()
-    steps = 0
-    obs = cell.observation()
-    while True:
-        result = cell.step(policy.act(obs))
-        steps += 1
-        obs = cell.observation()
-        if result.terminated or result.truncated:
-            break
-    return EpisodeResult(seed, steps, time.perf_counter() - t0, result.scores, cell.kpi.summary())
+    result = DeployedPolicy(cell).run_episode(policy, seed, weights)
+    return EpisodeResult(seed, cell.steps, time.perf_counter() - t0, result.scores, cell.kpi.summary())
 
 
 #: KPIs aggregated over episodes as means (None values are skipped).

@@ -1,10 +1,23 @@
-"""Speed-and-separation monitoring (ISO/TS 15066 style) applied to the 10-D action.
+"""Speed-and-separation monitoring (ISO/TS 15066 style) between any policy and the cell.
 
-The filter sits between any policy and the cell. With a person in the
-collaborative zone it scales the joint speed limits down until the worst-case
-TCP speed they allow is at most 250 mm/s (and slows the belt so parts stay
-pickable at that speed); inside the restricted zone it requests a protective
-stop. It never raises a limit the policy asked for.
+The cell runs this filter on every tick, in training, in evaluation and in the
+service alike (docs/sim.md, "Safety filter"). It reads the radial distance of
+the nearest person from the base axis (the simulated person, or a safety
+scanner's reading that the service passes in) and:
+
+- inside the restricted zone (< 0.5 m) requests a protective stop;
+- inside the warning field (< WARNING_RADIUS) scales the joint speed limit by
+  the factor that brings the worst-case TCP speed of *full* speed down to
+  250 mm/s at the current pose (so whatever the policy asks, the bound holds,
+  and a slower setting stays proportionally slower, like a speed override in a
+  robot's reduced mode), and caps the belt so parts stay pickable at that speed. The warning field reaches
+  beyond the collaborative zone (1.0 m) by the distance a person covers while
+  the arm brakes, so the arm is already slow when someone enters the zone;
+- never raises a limit the policy asked for.
+
+The speed limit drops at once; the interpolator brakes to it with the full
+acceleration and jerk limits (`accel_override`), not with the policy's gentler
+ones, which is what bounds the time above 250 mm/s (docs/service.md).
 """
 
 from __future__ import annotations
@@ -16,16 +29,27 @@ import numpy as np
 from numpy.typing import NDArray
 
 from sim_client import kinematics as kin
-from sim_client import layout, specs
+from sim_client import specs
 
-#: Belt speed cap while someone is in the collaborative zone, m/s (below the
-#: reduced TCP speed, so conveyor tracking still works).
+#: Belt speed cap while someone is in the warning field, m/s (below the reduced
+#: TCP speed, so conveyor tracking still works).
 REDUCED_BELT_SPEED: Final = 0.2
+#: Approach speed of a person for separation distances (ISO 13855), m/s.
+HUMAN_SPEED: Final = 1.6
+#: Reaction time: the filter acts on the next 50 ms tick, s.
+REACTION_TIME: Final = 0.05
+#: Time to brake the TCP from the fastest it reaches at full speed to 250 mm/s
+#: with the UR5's joint acceleration and jerk limits, s (docs/service.md derives it
+#: and tests/sim_client/test_safety.py measures it).
+BRAKE_TIME: Final = 0.2
+#: Radius at which the reduced speed starts: the collaborative zone plus the
+#: distance a person covers during the reaction and braking time.
+WARNING_RADIUS: Final = specs.COLLABORATIVE_RADIUS + HUMAN_SPEED * (REACTION_TIME + BRAKE_TIME)
 
 
 @dataclass(frozen=True)
 class SafetyVerdict:
-    """What the cell runs: the bounded action, a speed scale on its joint limits, a belt cap."""
+    """What the cell runs: the bounded action, a scale on its speed limit, a belt cap."""
 
     action: NDArray[np.float32]
     speed_scale: float
@@ -34,21 +58,25 @@ class SafetyVerdict:
     reduced: bool
 
 
-def worst_case_tcp_speed(q: NDArray[np.float64], speed_fractions: NDArray[np.float64]) -> float:
-    """Upper bound of the TCP speed when every joint runs at its speed limit."""
+def worst_case_tcp_speed(q: NDArray[np.float64], speed_fractions: NDArray[np.float64] | float) -> float:
+    """Upper bound of the TCP speed when every joint runs at its speed limit (fractions of 180 deg/s)."""
     jac = kin.jacobian(q)
     lever = np.linalg.norm(jac[:3], axis=0)  # m per rad/s, joint by joint
-    return float(np.sum(lever * speed_fractions * specs.JOINT_SPEED_LIMIT))
+    return float(np.sum(lever * np.broadcast_to(speed_fractions, (6,)) * specs.JOINT_SPEED_LIMIT))
+
+
+def bound_action(action: NDArray[np.floating]) -> NDArray[np.float32]:
+    """The action clipped to [-1, 1], with NaN as the middle of the range."""
+    return np.clip(np.nan_to_num(np.asarray(action, dtype=np.float64), nan=0.0), -1.0, 1.0).astype(np.float32)
 
 
 def filter_action(action: NDArray[np.floating], q: NDArray[np.float64], person_radius: float) -> SafetyVerdict:
     """Bound the action and apply the zone rules for a person at `person_radius` (m)."""
-    a = np.clip(np.nan_to_num(np.asarray(action, dtype=np.float64), nan=0.0), -1.0, 1.0).astype(np.float32)
+    a = bound_action(action)
     if person_radius < specs.RESTRICTED_RADIUS:
         return SafetyVerdict(a, 0.0, 0.0, protective_stop=True, reduced=True)
-    if person_radius >= specs.COLLABORATIVE_RADIUS:
+    if person_radius >= WARNING_RADIUS:
         return SafetyVerdict(a, 1.0, None, protective_stop=False, reduced=False)
-    phys = layout.action_to_physical(a)
-    bound = worst_case_tcp_speed(q, phys[:6])
+    bound = worst_case_tcp_speed(q, 1.0)
     scale = min(1.0, specs.REDUCED_TCP_SPEED / bound) if bound > 0 else 1.0
     return SafetyVerdict(a, scale, REDUCED_BELT_SPEED, protective_stop=False, reduced=True)

@@ -9,10 +9,10 @@ from numpy.typing import NDArray
 
 from sim_client import layout
 
-#: Physical set points of the scripted controller: 80 % joint speed on every
-#: joint, the article's 40 N grip, the nominal 0.3 m/s belt, 40 mm clearance,
-#: 0.1 s settle before the jaws open.
-SCRIPTED_SETTINGS: Final = np.array([0.8] * 6 + [40.0, 0.3, 0.04, 0.1])
+#: Physical set points of the scripted controller: 80 % joint speed, the
+#: article's 40 N grip, the nominal 0.3 m/s belt, 40 mm clearance, 0.1 s settle
+#: before the jaws open (in layout.ACTION_FIELDS order).
+SCRIPTED_SETTINGS: Final = np.array([0.8, 40.0, 0.3, 0.04, 0.1])
 
 
 def scripted_action(belt_speed: float | None = None) -> NDArray[np.float32]:

@@ -142,7 +142,30 @@ def test_floor_and_sum_hold_after_every_update(seq: list[ProductionContext], r: 
         _valid(ad.update(c), r.floor)
 
 
-@settings(max_examples=200, deadline=None)
+def _reference(c: ProductionContext) -> np.ndarray:
+    """The module docstring's rule table, written out independently of `explain`."""
+    w = np.full(6, 1 / 6)
+    if c.energy_price == "peak":
+        w[IDX["energy"]] *= 1.5
+    if c.energy_price == "off_peak":
+        w[IDX["energy"]] /= 1.5
+        w[IDX["throughput"]] *= 1.2
+    if c.demand_ratio > 1.1:
+        w[IDX["throughput"]] *= 1.3
+    if c.maintenance_due:
+        w[IDX["wear"]] *= 1.4
+    if c.quality_audit:
+        w[IDX["precision"]] *= 5.0
+    if c.people_present:
+        w[IDX["safety"]] *= 3.0
+    if c.hour is not None and 8 <= c.hour < 16:
+        w[IDX["throughput"]] *= 10 / 3
+    if c.hour is not None and (c.hour >= 22 or c.hour < 6):
+        w[IDX["energy"]] *= 10 / 3
+    return apply_floor(w, FLOOR)
+
+
+@settings(max_examples=300, deadline=None)
 @given(context=contexts)
-def test_pure_and_deterministic(context: ProductionContext) -> None:
-    np.testing.assert_array_equal(context_weights(context), context_weights(context))
+def test_weights_follow_the_documented_rule_table(context: ProductionContext) -> None:
+    np.testing.assert_allclose(context_weights(context), _reference(context), rtol=1e-12, atol=1e-15)

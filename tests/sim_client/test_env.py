@@ -34,7 +34,7 @@ def test_passes_gymnasium_env_checker() -> None:
 def test_spaces_and_vector_reward() -> None:
     env = gym.make("SortingCell-v0").unwrapped
     assert env.observation_space.shape == (layout.OBSERVATION.size,)
-    assert env.action_space.shape == (10,)
+    assert env.action_space.shape == (layout.ACTION.size,)
     assert env.reward_space.shape == (6,)
     obs, _ = env.reset(seed=5)
     assert env.observation_space.contains(obs)
@@ -94,3 +94,12 @@ def test_mo_gymnasium_wrappers_run_unmodified() -> None:
     env2.reset(seed=0)
     _, r2, *_ = env2.step(env2.action_space.sample())
     assert r2.shape == (6,)
+
+
+def test_one_step_is_one_decision_of_held_ticks() -> None:
+    env = gym.make("SortingCell-v0").unwrapped
+    env.reset(seed=3)
+    ticks0 = env.ticks
+    env.step(scripted_action())
+    assert env.ticks - ticks0 == env.cell.cfg.decision_ticks
+    assert env.cell.steps == env.cell.cfg.decision_ticks

@@ -1,0 +1,104 @@
+"""The pick-and-place state machine on hand-made inputs: one abort path, held set points, no stalls."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from sim_client.controller import (
+    GRASP_TIMEOUT,
+    OPEN_WIDTH,
+    PickPlaceController,
+    Sensed,
+    Settings,
+    _Job,
+)
+from sim_client.motion import JointInterpolator
+from sim_client.perception import Track
+
+DT = 0.05
+CUBE = np.array([0.05, 0.05, 0.05])
+
+
+def _settings(speed: float = 0.8, clearance: float = 0.04, grip: float = 40.0) -> Settings:
+    return Settings(np.full(6, speed), grip, 0.3, clearance, 0.1)
+
+
+def _sensed(ctl: PickPlaceController, tracks: dict[int, Track], t: float = 1.0) -> Sensed:
+    return Sensed(
+        t=t,
+        q_setpoint=ctl.q_ready.copy(),
+        qd_setpoint=np.zeros(6),
+        tcp_pos=np.array([0.56, -0.3, 0.025]),
+        jaw_opening=0.055,
+        jaw_force=0.0,
+        jaw_speed=0.0,
+        belt_speed=0.0,
+        belt_travel=0.0,
+        tracks=tracks,
+    )
+
+
+def _grasping(part: int = 3) -> PickPlaceController:
+    ctl = PickPlaceController(DT)
+    ctl.phase = "grasp"
+    ctl.job = _Job(part, 0.0, CUBE.copy(), 0.0, settings=_settings())
+    ctl.jaw_target = -0.06  # squeezing
+    return ctl
+
+
+def _track(x: float, y: float) -> Track:
+    tr = Track()
+    for _ in range(5):
+        tr.update(x, y, 0.0, CUBE, 0.0)
+    return tr
+
+
+def test_losing_the_part_during_the_grasp_opens_the_jaws() -> None:
+    ctl = _grasping()
+    cmd, _ = ctl.tick(_sensed(ctl, tracks={}), _settings(), JointInterpolator(), stop=False)
+    assert ctl.phase == "idle" and ctl.job is None
+    assert ctl.jaw_target == OPEN_WIDTH and cmd.jaw_target == OPEN_WIDTH
+
+
+def test_a_target_out_of_reach_during_the_grasp_opens_the_jaws() -> None:
+    ctl = _grasping()
+    far = {3: _track(3.0, 0.0)}  # 3 m away: the IK has no solution
+    sensed = _sensed(ctl, tracks=far)
+    sensed.tcp_pos = np.array([3.0, 0.0, 0.025])  # over it, so the servo aims there
+    cmd, _ = ctl.tick(sensed, _settings(), JointInterpolator(), stop=False)
+    assert ctl.phase == "idle" and ctl.job is None
+    assert ctl.jaw_target == OPEN_WIDTH and cmd.jaw_target == OPEN_WIDTH
+
+
+def test_a_stalled_grasp_gives_up_and_opens() -> None:
+    ctl = _grasping()
+    tracks = {3: _track(0.56, -0.3)}
+    interp = JointInterpolator()
+    interp.reset(ctl.q_ready)
+    ticks = 0
+    while ctl.phase == "grasp":
+        _, ev = ctl.tick(_sensed(ctl, tracks), _settings(), interp, stop=False)
+        ticks += 1
+        assert ticks * DT <= GRASP_TIMEOUT + 2 * DT
+    assert ev.grasp_failed == 3
+    assert ctl.jaw_target == OPEN_WIDTH
+
+
+def test_per_part_set_points_are_held_for_the_whole_job() -> None:
+    ctl = _grasping()
+    held = ctl.in_force(_settings(clearance=0.12, grip=100.0))
+    assert held.clearance == pytest.approx(0.04) and held.grip_force == pytest.approx(40.0)
+    ctl.job = None
+    free = ctl.in_force(_settings(clearance=0.12, grip=100.0))
+    assert free.clearance == pytest.approx(0.12) and free.grip_force == pytest.approx(100.0)
+
+
+def test_the_speed_is_held_through_a_phase_and_follows_the_policy_at_the_next() -> None:
+    ctl = PickPlaceController(DT)
+    ctl.phase = "transport"
+    first = ctl.in_force(_settings(speed=0.5)).speed
+    later = ctl.in_force(_settings(speed=1.0)).speed
+    np.testing.assert_allclose(later, first)
+    ctl.phase = "lower"
+    np.testing.assert_allclose(ctl.in_force(_settings(speed=1.0)).speed, 1.0)
