@@ -6,6 +6,9 @@
 - The actor maximises the scalarised value sum_i w_i Q_i(s, pi(s, w)), with w
   read from the observation (every transition carries its episode's weights).
 - Replay is prioritised by the scalarised TD error |w . delta|.
+- The actor is kept near an anchor: the set point for w that the first stage
+  found (`distill` fits the actor's set-point part to it, `anchor()` freezes a
+  copy), so RL learns where a state-dependent action beats that set point.
 """
 
 from __future__ import annotations
@@ -35,7 +38,7 @@ class ApoMorlAgent:
         torch.manual_seed(cfg.seed)
         prior = scripted_action() if cfg.action_prior == "scripted" else None
         self.actor = Actor(cfg.actor_hidden, prior)
-        self.prior = torch.as_tensor(prior if prior is not None else np.zeros(layout.ACTION.size), dtype=torch.float32)
+        self.anchor_actor = copy.deepcopy(self.actor).requires_grad_(False)
         self.critic = TwinCritic(cfg.critic_trunk)
         self.actor_target = copy.deepcopy(self.actor)
         self.critic_target = copy.deepcopy(self.critic)
@@ -61,7 +64,11 @@ class ApoMorlAgent:
             a = a + self.rng.normal(0.0, noise, size=a.shape)
         return np.clip(a, -1.0, 1.0).astype(np.float32)
 
-    def update(self, beta: float) -> dict[str, float]:
+    def update_critic_only(self, beta: float) -> dict[str, float]:
+        """A critic step with the actor held (the warm-up on the first stage's transitions)."""
+        return self.update(beta, actor=False)
+
+    def update(self, beta: float, actor: bool = True) -> dict[str, float]:
         """One gradient step on the critics (and, every policy_delay, the actor)."""
         cfg = self.cfg
         batch, idx, isw = self.replay.sample(cfg.batch_size, beta)
@@ -89,27 +96,54 @@ class ApoMorlAgent:
         critic_loss = (weight * (td1.pow(2) + (td2.pow(2) if cfg.twin_critics else 0))).sum(-1).mean()
         self.critic_opt.zero_grad(set_to_none=True)
         critic_loss.backward()
-        nn.utils.clip_grad_norm_(self.critic.parameters(), 10.0)
+        nn.utils.clip_grad_norm_(self.critic.parameters(), 10.0, foreach=True)
         self.critic_opt.step()
         self.replay.update_priorities(idx, (td1.detach() * w).sum(-1).numpy())
         out = {"critic_loss": float(critic_loss.detach()), "q_scalar": float((q1.detach() * w).sum(-1).mean())}
         self.updates += 1
-        if self.updates % cfg.policy_delay == 0:
+        if not actor:
+            self._soft_update(self.critic, self.critic_target)
+        elif self.updates % cfg.policy_delay == 0:
             pi = self.actor(obs)
             q = (self.critic.q1(obs, pi) * w).sum(-1)
             # TD3+BC's normalisation: the Q term has unit scale whatever the reward
             # scale, so prior_coef means the same in every run.
             actor_loss = -(q / q.abs().mean().detach().clamp_min(1e-6)).mean()
             if cfg.action_prior != "none" and cfg.prior_coef > 0:
-                actor_loss = actor_loss + cfg.prior_coef * (pi - self.prior).pow(2).mean()
+                with torch.no_grad():
+                    anchor = torch.tanh(self.anchor_actor.setpoint_logit(w))
+                actor_loss = actor_loss + cfg.prior_coef * (pi - anchor).pow(2).mean()
             self.actor_opt.zero_grad(set_to_none=True)
             actor_loss.backward()
-            nn.utils.clip_grad_norm_(self.actor.parameters(), 10.0)
+            nn.utils.clip_grad_norm_(self.actor.parameters(), 10.0, foreach=True)
             self.actor_opt.step()
             self._soft_update(self.actor, self.actor_target)
             self._soft_update(self.critic, self.critic_target)
             out["actor_loss"] = float(actor_loss.detach())
         return out
+
+    def distill(self, weights: NDArray[np.float64], targets: NDArray[np.float64], steps: int) -> float:
+        """Fit the actor's set-point part so that it outputs targets[i] for weights[i]; returns the last MSE.
+
+        Only `setpoint` learns here; the state-dependent residual stays as it is.
+        """
+        w = torch.as_tensor(weights, dtype=torch.float32)
+        y = torch.as_tensor(np.clip(targets, -0.999, 0.999), dtype=torch.float32)
+        opt = torch.optim.Adam(self.actor.setpoint.parameters(), lr=1e-3)
+        gen = torch.Generator().manual_seed(self.cfg.seed)
+        loss = torch.zeros(())
+        for _ in range(steps):
+            idx = torch.randint(0, len(w), (min(256, len(w)),), generator=gen)
+            loss = (torch.tanh(self.actor.setpoint_logit(w[idx])) - y[idx]).pow(2).mean()
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+        self.actor_target.load_state_dict(self.actor.state_dict())
+        return float(loss.detach())
+
+    def anchor(self) -> None:
+        """Freeze the current set-point map as what the actor loss pulls towards."""
+        self.anchor_actor.load_state_dict(self.actor.state_dict())
 
     def _soft_update(self, net: nn.Module, target: nn.Module) -> None:
         with torch.no_grad():
@@ -118,6 +152,7 @@ class ApoMorlAgent:
     def state_dict(self) -> dict[str, Any]:
         return {
             "actor": self.actor.state_dict(),
+            "anchor": self.anchor_actor.state_dict(),
             "critic": self.critic.state_dict(),
             "actor_target": self.actor_target.state_dict(),
             "critic_target": self.critic_target.state_dict(),
@@ -129,6 +164,7 @@ class ApoMorlAgent:
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.actor.load_state_dict(state["actor"])
+        self.anchor_actor.load_state_dict(state["anchor"])
         self.critic.load_state_dict(state["critic"])
         self.actor_target.load_state_dict(state["actor_target"])
         self.critic_target.load_state_dict(state["critic_target"])

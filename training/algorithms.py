@@ -3,38 +3,10 @@
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field
-from pathlib import Path
-from typing import Any
 
-import numpy as np
-from numpy.typing import NDArray
+from training.interface import Trained, TrainRequest
 
-from sim_client.config import CellConfig
-from training.evaluate import Deployment
-
-
-@dataclass
-class TrainRequest:
-    algorithm: str
-    seed: int
-    ticks: int
-    out_dir: Path
-    progress: bool = False
-    cell_config: CellConfig = field(default_factory=CellConfig)
-    episodes: int | None = None  # APO-MORL only: an episode cap instead of a tick budget
-
-
-@dataclass
-class Trained:
-    """A trained algorithm: how it deploys, what it cost, how it converged."""
-
-    deploy: Callable[[NDArray[np.float64]], Deployment]
-    ticks: int
-    wall_s: float
-    hv_curve: list[dict[str, float]]
-    info: dict[str, Any] = field(default_factory=dict)
-    n_policies: int = 1
+__all__ = ["ALGORITHMS", "DEPENDS", "PEERS", "TrainRequest", "Trained"]
 
 
 def _apo_morl(req: TrainRequest) -> Trained:

@@ -1,4 +1,22 @@
-"""The APO-MORL training loop: episodes, A2 preferences, the Pareto archive, checkpoints, logs."""
+"""The APO-MORL training loop: set points first, then RL on the state-dependent part, a raced archive.
+
+Stage 1 (first `setpoint_fraction` of the budget): episodes of constant set
+points, chosen by a Gaussian-process prediction model of the six scores
+(training.setpoints), one preference of each batch from the A2 rule. Their
+transitions fill the replay buffer.
+
+Stage 2: the actor's set-point part is fitted to the model's best set point for
+every preference, the critics warm up on stage 1's transitions, and the best
+constant set points (and the scripted one) are raced into the archive.
+
+Stage 3 (the rest of the budget): TD3 with six objective heads on the actor's
+state-dependent part, pulled towards the stage 2 set point for its weights;
+every `archive_every` episodes the actor, conditioned on some grid preferences,
+is raced into the archive (training.racing), and at the end on all of them.
+
+Every episode of training and selection runs through sim_client.control, as the
+service runs a policy.
+"""
 
 from __future__ import annotations
 
@@ -7,6 +25,7 @@ import json
 import logging
 import time
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -20,18 +39,20 @@ from sim_client import layout
 from sim_client.cell import Cell
 from sim_client.config import CellConfig
 from sim_client.env import SortingCellEnv
+from sim_client.scripted import scripted_action
 from training.agent import ApoMorlAgent, TorchPolicy
 from training.config import ApoMorlConfig
-from training.evaluate import ARCHIVE_SEEDS, evaluate, hypervolume, preference_set
+from training.evaluate import archive_grid, hypervolume, run_episodes
 from training.nets import Actor
-from training.pareto import ArchiveEntry, ParetoArchive
-from training.preferences import AdaptivePreferences, sample_episode_weights
+from training.preferences import AdaptivePreferences, project_to_simplex_with_floor, sample_episode_weights
+from training.racing import Candidate, Episode, RacingArchive
 from training.replay import PrioritizedReplay
-from training.wrappers import ActionRepeat
+from training.seeds import SELECTION_SEEDS, train_seed
+from training.setpoints import ScoreModel, best_for, candidate_pool, latin_hypercube, propose
 
 log = logging.getLogger(__name__)
 
-TICKS_PER_EPISODE_ESTIMATE = 1300  # a 12-part episode at the nominal belt speed
+TICKS_PER_EPISODE_ESTIMATE = 1300  # a 12-part episode of the scripted controller at saturation
 
 
 def ticks_per_episode(cell_config: CellConfig) -> int:
@@ -41,17 +62,22 @@ def ticks_per_episode(cell_config: CellConfig) -> int:
 
 LOG_FIELDS = (
     "episode",
+    "stage",
     "ticks",
     "wall_s",
     "source",
     *(f"w_{o}" for o in layout.OBJECTIVES),
     *(f"score_{o}" for o in layout.OBJECTIVES),
+    "collisions",
     "noise",
     "critic_loss",
     "actor_loss",
     "q_scalar",
+    "updates_per_s",
+    "ticks_per_s",
     "archive_size",
     "archive_hv",
+    "selection_episodes",
 )
 
 
@@ -63,21 +89,13 @@ class TrainState:
     ticks: int = 0
     decisions: int = 0
     wall_s: float = 0.0
-    archive: ParetoArchive = field(default_factory=ParetoArchive)
+    stage: int = 1
+    setpoints_x: list[list[float]] = field(default_factory=list)
+    setpoints_y: list[list[float]] = field(default_factory=list)
     snapshots: dict[int, dict[str, torch.Tensor]] = field(default_factory=dict)
     hv_curve: list[dict[str, float]] = field(default_factory=list)
-    archive_round: int = 0
-
-
-def _episode_seed(run_seed: int, episode: int) -> int:
-    # Training seeds stay below the held-out evaluation seeds (10 000+).
-    return (run_seed * 7919 + episode) % 10_000
-
-
-def _noise(cfg: ApoMorlConfig, episode: int, total: int) -> float:
-    span = max(1.0, cfg.noise_decay_fraction * total)
-    frac = min(1.0, episode / span)
-    return cfg.noise_start + frac * (cfg.noise_end - cfg.noise_start)
+    rounds: int = 0
+    next_snapshot: int = 1
 
 
 class NStep:
@@ -110,6 +128,16 @@ class NStep:
         self.replay.add(obs, action, np.asarray(ret, dtype=np.float32), nxt, terminated, steps=k)
 
 
+class ConstantPolicy:
+    """A fixed action behind the act(obs) contract."""
+
+    def __init__(self, action: NDArray[np.floating]) -> None:
+        self.action = np.clip(np.asarray(action, dtype=np.float32), -1.0, 1.0)
+
+    def act(self, obs: NDArray[np.float32]) -> NDArray[np.float32]:
+        return self.action
+
+
 class ApoMorlTrainer:
     """Runs (or resumes) one APO-MORL training run into `run_dir`."""
 
@@ -121,15 +149,30 @@ class ApoMorlTrainer:
         torch.set_num_threads(cfg.torch_threads)
         self.agent = ApoMorlAgent(cfg)
         self.prefs = AdaptivePreferences(cfg.a2)
-        self.state = TrainState(archive=ParetoArchive(cfg.archive_capacity))
+        self.state = TrainState()
         self.rng = np.random.default_rng(cfg.seed)
-        self.env = ActionRepeat(SortingCellEnv(self.cell_config), cfg.action_repeat)
+        self.env = SortingCellEnv(self.cell_config)
         self.eval_cell = Cell(self.cell_config)
-        self.archive_prefs = preference_set(4 * cfg.archive_preferences, seed=7)
-        total = cfg.episodes
+        self.grid = archive_grid()
+        self.archive = RacingArchive(self.grid, SELECTION_SEEDS, cfg.archive_episodes, cfg.archive_screen)
+        self.selection_ticks = 0
+        per_episode = ticks_per_episode(self.cell_config)
+        self.total_ticks = cfg.max_ticks if cfg.max_ticks is not None else cfg.episodes * per_episode
+        self._constants: dict[int, NDArray[np.float32]] = {}
+        self._timing = {"updates": 0, "update_s": 0.0, "ticks": 0, "tick_s": 0.0}
+
+    # --- budget -------------------------------------------------------------------
+    def _budget_left(self) -> bool:
+        s, cfg = self.state, self.cfg
         if cfg.max_ticks is not None:
-            total = min(total, max(1, cfg.max_ticks // ticks_per_episode(self.cell_config)))
-        self.total_episodes = total
+            return s.ticks < cfg.max_ticks
+        return s.episode < cfg.episodes
+
+    def _stage1_left(self) -> bool:
+        s, cfg = self.state, self.cfg
+        if cfg.max_ticks is not None:
+            return s.ticks < cfg.setpoint_fraction * cfg.max_ticks
+        return s.episode < round(cfg.setpoint_fraction * cfg.episodes)
 
     # --- checkpoints ---------------------------------------------------------------
     @property
@@ -137,30 +180,21 @@ class ApoMorlTrainer:
         return self.run_dir / "checkpoint.pt"
 
     def save_checkpoint(self) -> None:
-        s = self.state
+        rp = self.agent.replay
         payload = {
             "config": self.cfg.to_dict(),
             "agent": self.agent.state_dict(),
-            "replay": {
-                k: getattr(self.agent.replay, k)
-                for k in ("obs", "next_obs", "act", "rew", "done", "steps", "pos", "full", "max_priority")
-            }
-            | {"tree": self.agent.replay.tree.tree, "rng": self.agent.replay.rng.bit_generator.state},
+            "replay": {k: getattr(rp, k) for k in ("obs", "next_obs", "act", "rew", "done", "steps", "pos", "full")}
+            | {"max_priority": rp.max_priority, "tree": rp.tree.tree, "rng": rp.rng.bit_generator.state},
             "prefs": {
                 "weights": self.prefs.weights,
                 "performance": self.prefs.performance,
                 "episodes": self.prefs.episodes,
             },
-            "state": {
-                "episode": s.episode,
-                "ticks": s.ticks,
-                "decisions": s.decisions,
-                "wall_s": s.wall_s,
-                "archive": s.archive.to_dict(),
-                "hv_curve": s.hv_curve,
-                "archive_round": s.archive_round,
-            },
-            "snapshots": s.snapshots,
+            "state": self.state,
+            "archive": self.archive,
+            "constants": self._constants,
+            "selection_ticks": self.selection_ticks,
             "rng": self.rng.bit_generator.state,
         }
         tmp = self.checkpoint_path.with_suffix(".tmp")
@@ -171,70 +205,211 @@ class ApoMorlTrainer:
         payload = torch.load(self.checkpoint_path, weights_only=False)
         self.agent.load_state_dict(payload["agent"])
         rp = self.agent.replay
-        for k in ("obs", "next_obs", "act", "rew", "done", "steps", "pos", "full", "max_priority"):
-            if k in payload["replay"]:  # checkpoints before n-step returns have no "steps" (all 1)
-                setattr(rp, k, payload["replay"][k])
-        rp.tree.tree = payload["replay"]["tree"]
-        rp.rng.bit_generator.state = payload["replay"]["rng"]
+        for k, v in payload["replay"].items():
+            if k == "tree":
+                rp.tree.tree = v
+            elif k == "rng":
+                rp.rng.bit_generator.state = v
+            else:
+                setattr(rp, k, v)
         self.prefs.weights = payload["prefs"]["weights"]
         self.prefs.performance = payload["prefs"]["performance"]
         self.prefs.episodes = payload["prefs"]["episodes"]
-        st = payload["state"]
-        self.state = TrainState(
-            episode=st["episode"],
-            ticks=st["ticks"],
-            decisions=st["decisions"],
-            wall_s=st["wall_s"],
-            archive=ParetoArchive.from_dict(st["archive"], self.cfg.archive_capacity),
-            snapshots=payload["snapshots"],
-            hv_curve=st["hv_curve"],
-            archive_round=st["archive_round"],
-        )
+        self.state = payload["state"]
+        self.archive = payload["archive"]
+        self._constants = payload["constants"]
+        self.selection_ticks = payload["selection_ticks"]
         self.rng.bit_generator.state = payload["rng"]
-        log.info("resumed from episode %d (%d ticks)", self.state.episode, self.state.ticks)
+        log.info("resumed from episode %d (%d ticks, stage %d)", self.state.episode, self.state.ticks, self.state.stage)
 
     # --- the archive -------------------------------------------------------------
-    def archive_round(self, prefs: NDArray[np.float64] | None = None) -> None:
-        """Evaluate the current actor at a few preference vectors on held-out seeds.
+    def _policy_for(self, cand: Candidate) -> Any:
+        if cand.snapshot in self._constants:
+            return ConstantPolicy(self._constants[cand.snapshot])
+        actor = Actor(self.cfg.actor_hidden)
+        actor.load_state_dict(self.state.snapshots[cand.snapshot])
+        return TorchPolicy(actor)
 
-        Without `prefs`, the round's vectors rotate through the fixed set.
-        """
-        s, cfg = self.state, self.cfg
-        rotating = prefs is None
-        if prefs is None:
-            k = cfg.archive_preferences
-            start = (s.archive_round * k) % len(self.archive_prefs)
-            prefs = np.roll(self.archive_prefs, -start, axis=0)[:k]
-        snapshot_id = s.episode
-        actor = Actor(cfg.actor_hidden)
-        actor.load_state_dict(self.agent.actor.state_dict())
-        policy = TorchPolicy(actor)
-        # Every round on the same held-out seeds: the seed moves an objective more than
-        # training does (the scripted controller's throughput is 0.63 on seeds 20000-1
-        # and 0.98 on 10000-1), so candidates measured on different seeds would be
-        # kept or dropped on the luck of their seeds.
-        seeds = ARCHIVE_SEEDS[: cfg.archive_episodes]
-        candidates = []
-        for w in prefs:
-            est = evaluate(policy, w, seeds, self.eval_cell)
-            candidates.append(ArchiveEntry(snapshot_id, w, est.mean, est.ci95, est.kpis, est.episodes, s.episode))
-        kept = s.archive.add(candidates)
-        if kept:
-            s.snapshots[snapshot_id] = {k2: v.clone() for k2, v in actor.state_dict().items()}
-        live = {e.snapshot for e in s.archive.entries}
-        s.snapshots = {sid: sd for sid, sd in s.snapshots.items() if sid in live}
-        hv = hypervolume(s.archive.points(), mc_samples=0).moocore if s.archive.entries else 0.0
+    def _evaluate(self, cand: Candidate, g: int | None, seeds: Sequence[int]) -> list[Episode]:
+        """Selection episodes of a candidate (with grid preference g in its observation)."""
+        w = self.grid[g] if g is not None else np.full(layout.N_OBJECTIVES, 1.0 / layout.N_OBJECTIVES)
+        out = []
+        for scores, kpis in run_episodes(self._policy_for(cand), w, seeds, self.eval_cell):
+            self.selection_ticks += self.eval_cell.steps
+            out.append(Episode(scores, int(kpis["collisions"]), kpis))
+        return out
+
+    def _snapshot(self, actor: Actor | None = None) -> int:
+        """Store a copy of the actor (default: the current one); returns its id."""
+        sid = self.state.next_snapshot
+        self.state.next_snapshot += 1
+        src = self.agent.actor if actor is None else actor
+        self.state.snapshots[sid] = {k: v.detach().clone() for k, v in src.state_dict().items()}
+        return sid
+
+    def _constant(self, action: NDArray[np.floating], label: str) -> Candidate:
+        actor = Actor(self.cfg.actor_hidden).make_constant(np.asarray(action, dtype=np.float64))
+        sid = self._snapshot(actor)
+        self._constants[sid] = np.asarray(action, dtype=np.float32)
+        return Candidate(sid, weight_blind=True, label=label)
+
+    def _prune_snapshots(self) -> None:
+        live = self.archive.snapshots()
+        self.state.snapshots = {k: v for k, v in self.state.snapshots.items() if k in live}
+        self._constants = {k: v for k, v in self._constants.items() if k in live}
+
+    def _record_hv(self) -> None:
+        s = self.state
+        points = self.archive.points()
+        hv = hypervolume(points, mc_samples=0).moocore if len(points) else 0.0
         s.hv_curve.append(
             {
                 "episode": s.episode,
                 "ticks": s.ticks,
                 "wall_s": s.wall_s,
                 "hv": hv,
-                "archive_size": len(s.archive.entries),
+                "archive_size": len(self.archive.filled),
+                "selection_ticks": self.selection_ticks,
             }
         )
-        if rotating:
-            s.archive_round += 1
+
+    def offer_actor(self, grids: Sequence[int]) -> list[int]:
+        """Race the current actor, conditioned on each of these grid preferences."""
+        sid = self._snapshot()
+        cand = Candidate(sid, weight_blind=False, label=f"rl-e{self.state.episode}")
+        won: list[int] = []
+        for g in grids:
+            won += self.archive.offer(cand, self._evaluate, [g])
+        self._prune_snapshots()
+        self._record_hv()
+        return won
+
+    # --- stage 1 and 2: set points ----------------------------------------------
+    def _stage1_generation(self) -> list[dict[str, Any]]:
+        s, cfg = self.state, self.cfg
+        d = layout.ACTION.size
+        if not s.setpoints_x:
+            xs = latin_hypercube(self.rng, cfg.setpoint_initial, d)
+            xs[0] = scripted_action()
+            prefs = [np.full(layout.N_OBJECTIVES, 1.0 / layout.N_OBJECTIVES)] * len(xs)
+            sources = ["scripted"] + ["lhs"] * (len(xs) - 1)
+        else:
+            model = ScoreModel(np.array(s.setpoints_x), np.array(s.setpoints_y))
+            pool = candidate_pool(model, self.rng)
+            w_a2, _ = sample_episode_weights(self.rng, self.prefs, 1.0)
+            k = cfg.setpoint_batch - 1
+            start = (s.rounds * k) % len(self.grid)
+            grid_w = np.roll(self.grid, -start, axis=0)[:k]
+            prefs = [w_a2, *grid_w]
+            xs = propose(pool, np.array(prefs), cfg.setpoint_kappa)
+            sources = ["a2"] + ["grid"] * (len(xs) - 1)
+            s.rounds += 1
+        # One seed for the whole generation: its set points compare on equal terms.
+        seed = train_seed(cfg.seed, s.episode)
+        rows = []
+        for x, w, src in zip(xs, prefs, sources, strict=False):
+            rows.append(self._episode(np.asarray(w), src, seed=seed, constant=np.asarray(x, dtype=np.float32)))
+            s.setpoints_x.append([float(v) for v in x])
+            s.setpoints_y.append([float(v) for v in rows[-1]["_scores"]])
+            if not self._stage1_left() or not self._budget_left():
+                break
+        return rows
+
+    def _stage2(self) -> None:
+        """Fit the set-point map, warm up the critics, race the best constants (and the scripted one)."""
+        s, cfg = self.state, self.cfg
+        model = ScoreModel(np.array(s.setpoints_x), np.array(s.setpoints_y))
+        pool = candidate_pool(model, self.rng)
+        # Targets for the actor's set-point part: every grid preference and random ones.
+        w_fit = np.concatenate([self.grid, self.rng.dirichlet(np.ones(layout.N_OBJECTIVES), 2048)])
+        w_fit = np.array([project_to_simplex_with_floor(w, 0.0) for w in w_fit])
+        targets = pool.x[best_for(pool, w_fit, -cfg.setpoint_trust)]
+        mse = self.agent.distill(w_fit, targets, cfg.distill_steps)
+        self.agent.anchor()
+        log.info("set-point map fitted (MSE %.4f over %d preferences)", mse, len(w_fit))
+        for _ in range(cfg.critic_warmup if len(self.agent.replay) >= cfg.batch_size else 0):
+            self.agent.update_critic_only(0.4)
+        # Race the scripted set point and the model's best constant for each grid preference.
+        chosen = [scripted_action().astype(np.float64)]
+        for x in pool.x[best_for(pool, self.grid, -cfg.setpoint_trust)]:
+            if all(np.linalg.norm(x - c) > 1e-6 for c in chosen):
+                chosen.append(x)
+        for i, x in enumerate(chosen):
+            self.archive.offer(self._constant(x, "scripted" if i == 0 else f"setpoint{i}"), self._evaluate)
+        self._prune_snapshots()
+        self._record_hv()
+        s.stage = 3
+
+    # --- one episode ---------------------------------------------------------------
+    def _episode(
+        self, w: NDArray[np.float64], source: str, seed: int, constant: NDArray[np.float32] | None = None
+    ) -> dict[str, Any]:
+        """One training episode: a constant set point (stage 1) or the actor with exploration (stage 3)."""
+        cfg, s, agent = self.cfg, self.state, self.agent
+        obs, _ = self.env.reset(seed=seed, options={"weights": w})
+        ticks0 = self.env.ticks
+        losses: dict[str, list[float]] = {"critic_loss": [], "actor_loss": [], "q_scalar": []}
+        noise = 0.0
+        held: NDArray[np.float64] | float = 0.0
+        white = 0.0
+        if constant is None:
+            noise = _noise(cfg, s.episode, self._expected_episodes())
+            # The noise splits into a part held for the episode and white noise per
+            # decision: the actions are set points whose effect shows over a cycle.
+            held = self.rng.normal(0.0, noise * np.sqrt(cfg.noise_held), layout.ACTION.size)
+            white = noise * np.sqrt(1.0 - cfg.noise_held)
+        steps = NStep(agent.replay, cfg.n_step, cfg.gamma)
+        info: dict[str, Any] = {}
+        t_env = 0.0
+        while True:
+            if constant is not None:
+                action = constant
+            else:
+                action = np.clip(agent.act(obs, white) + held, -1, 1).astype(np.float32)
+            t0 = time.perf_counter()
+            nxt, reward, terminated, truncated, info = self.env.step(action)
+            t_env += time.perf_counter() - t0
+            steps.add(obs, action, reward, nxt, terminated, end=terminated or truncated)
+            s.decisions += 1
+            obs = nxt
+            if constant is None and len(agent.replay) >= cfg.batch_size:
+                beta = cfg.per_beta0 + (1 - cfg.per_beta0) * min(1.0, s.ticks / max(1, self.total_ticks))
+                t1 = time.perf_counter()
+                for _ in range(cfg.updates_per_decision):
+                    for k, v in agent.update(beta).items():
+                        losses[k].append(v)
+                self._timing["update_s"] += time.perf_counter() - t1
+                self._timing["updates"] += cfg.updates_per_decision
+            if terminated or truncated:
+                break
+        ticks = self.env.ticks - ticks0
+        s.ticks += ticks
+        self._timing["ticks"] += ticks
+        self._timing["tick_s"] += t_env
+        scores = np.asarray(info["scores"], dtype=np.float64)
+        self.prefs.observe(scores)
+        s.episode += 1
+        tm = self._timing
+        row: dict[str, Any] = {
+            "episode": s.episode,
+            "stage": 1 if constant is not None else 3,
+            "ticks": s.ticks,
+            "source": source,
+            "noise": round(noise, 4),
+            "collisions": int(info["kpis"]["collisions"]),
+            "updates_per_s": round(tm["updates"] / tm["update_s"], 1) if tm["update_s"] > 0 else "",
+            "ticks_per_s": round(tm["ticks"] / tm["tick_s"], 1) if tm["tick_s"] > 0 else "",
+            "_scores": scores,
+        }
+        row.update({f"w_{o}": round(float(v), 4) for o, v in zip(layout.OBJECTIVES, w, strict=True)})
+        row.update({f"score_{o}": round(float(v), 4) for o, v in zip(layout.OBJECTIVES, scores, strict=True)})
+        row.update({k: (round(float(np.mean(v)), 6) if v else "") for k, v in losses.items()})
+        return row
+
+    def _expected_episodes(self) -> int:
+        if self.cfg.max_ticks is not None:
+            return max(1, self.cfg.max_ticks // ticks_per_episode(self.cell_config))
+        return self.cfg.episodes
 
     # --- the loop ----------------------------------------------------------------
     def run(self, progress: bool = True) -> dict[str, Any]:
@@ -242,38 +417,56 @@ class ApoMorlTrainer:
         log_path = self.run_dir / "train_log.csv"
         new_log = not log_path.exists() or s.episode == 0
         log_file = log_path.open("w" if new_log else "a", newline="")
-        writer = csv.DictWriter(log_file, fieldnames=LOG_FIELDS)
+        writer = csv.DictWriter(log_file, fieldnames=LOG_FIELDS, extrasaction="ignore")
         if new_log:
             writer.writeheader()
         bar = tqdm(
-            total=self.total_episodes,
-            initial=s.episode,
+            total=self.total_ticks,
+            initial=s.ticks,
             disable=not progress,
             desc="apo-morl",
-            unit="ep",
+            unit="tick",
             dynamic_ncols=True,
         )
         t_start = time.perf_counter() - s.wall_s
+        since_round = 0
         try:
-            if cfg.archive_initial and s.episode == 0 and not s.hv_curve:
-                # The actor starts at the scripted prior: measure it, so the archive
-                # holds what training started from unless something dominates it.
-                self.archive_round(np.full((1, layout.N_OBJECTIVES), 1.0 / layout.N_OBJECTIVES))
-            while s.episode < self.total_episodes and (cfg.max_ticks is None or s.ticks < cfg.max_ticks):
-                row = self._episode()
+            while self._budget_left():
+                if s.stage == 1 and self._stage1_left():
+                    rows = self._stage1_generation()
+                else:
+                    if s.stage == 1:
+                        self._stage2()
+                    w, source = sample_episode_weights(self.rng, self.prefs, cfg.p_adaptive)
+                    rows = [self._episode(w, source, seed=train_seed(cfg.seed, s.episode))]
+                    since_round += 1
+                    if since_round >= cfg.archive_every and self._budget_left():
+                        since_round = 0
+                        k = cfg.archive_round
+                        start = (s.rounds * k) % len(self.grid)
+                        self.offer_actor([int(g) for g in np.roll(np.arange(len(self.grid)), -start)[:k]])
+                        s.rounds += 1
                 s.wall_s = time.perf_counter() - t_start
-                if s.episode % cfg.archive_every == 0:
-                    self.archive_round()
-                hv = s.hv_curve[-1]["hv"] if s.hv_curve else 0.0
-                row.update(wall_s=round(s.wall_s, 2), archive_size=len(s.archive.entries), archive_hv=hv)
-                writer.writerow(row)
+                for row in rows:
+                    hv = s.hv_curve[-1]["hv"] if s.hv_curve else 0.0
+                    row.update(
+                        wall_s=round(s.wall_s, 2),
+                        archive_size=len(self.archive.filled),
+                        archive_hv=hv,
+                        selection_episodes=self.archive.episodes_run,
+                    )
+                    writer.writerow(row)
                 log_file.flush()
-                if s.episode % cfg.checkpoint_every == 0:
-                    self.save_checkpoint()
-                bar.update(1)
-                bar.set_postfix(hv=f"{hv:.4f}", archive=len(s.archive.entries), ticks=s.ticks)
-            if not s.hv_curve or s.hv_curve[-1]["episode"] != s.episode:
-                self.archive_round()
+                self.save_checkpoint()
+                bar.update(s.ticks - bar.n)
+                bar.set_postfix(
+                    stage=s.stage,
+                    archive=len(self.archive.filled),
+                    hv=f"{s.hv_curve[-1]['hv']:.3f}" if s.hv_curve else "-",
+                )
+            if s.stage == 1:
+                self._stage2()
+            self.offer_actor(range(len(self.grid)))
             s.wall_s = time.perf_counter() - t_start
             self.save_checkpoint()
         finally:
@@ -281,64 +474,39 @@ class ApoMorlTrainer:
             log_file.close()
         return self.write_outputs()
 
-    def _episode(self) -> dict[str, Any]:
-        cfg, s, agent = self.cfg, self.state, self.agent
-        w, source = sample_episode_weights(self.rng, self.prefs, cfg.p_adaptive)
-        noise = _noise(cfg, s.episode, self.total_episodes)
-        # The noise splits into a part held for the episode and white noise per decision
-        # (equal total variance): the actions are set points whose effect shows over a
-        # pick cycle, which a 0.25 s wiggle barely moves.
-        held = self.rng.normal(0.0, noise * np.sqrt(cfg.noise_held), layout.ACTION.size) if cfg.noise_held else 0.0
-        white = noise * np.sqrt(1.0 - cfg.noise_held)
-        obs, _ = self.env.reset(seed=_episode_seed(cfg.seed, s.episode), options={"weights": w})
-        ticks0 = self.env.ticks
-        losses: dict[str, list[float]] = {"critic_loss": [], "actor_loss": [], "q_scalar": []}
-        warm = self.rng.uniform(-1, 1, layout.ACTION.size)
-        steps = NStep(agent.replay, cfg.n_step, cfg.gamma)
-        info: dict[str, Any] = {}
-        while True:
-            if s.decisions < cfg.learning_starts:
-                # Warm-up: one random setting per episode with a little jitter. The
-                # settings act over seconds, so per-decision white noise tells the
-                # critic little; whole-episode settings span the trade-offs.
-                action = np.clip(warm + self.rng.normal(0.0, 0.1, warm.size), -1, 1).astype(np.float32)
-            else:
-                action = np.clip(agent.act(obs, white) + held, -1, 1).astype(np.float32)
-            nxt, reward, terminated, truncated, info = self.env.step(action)
-            steps.add(obs, action, reward, nxt, terminated, end=terminated or truncated)
-            s.decisions += 1
-            obs = nxt
-            if s.decisions >= cfg.learning_starts and len(agent.replay) >= cfg.batch_size:
-                beta = cfg.per_beta0 + (1 - cfg.per_beta0) * min(1.0, s.episode / max(1, self.total_episodes))
-                for _ in range(cfg.updates_per_decision):
-                    for k, v in agent.update(beta).items():
-                        losses[k].append(v)
-            if terminated or truncated:
-                break
-        s.ticks += self.env.ticks - ticks0
-        self.env.ticks = 0
-        scores = np.asarray(info["scores"], dtype=np.float64)
-        self.prefs.observe(scores)
-        s.episode += 1
-        row: dict[str, Any] = {"episode": s.episode, "ticks": s.ticks, "source": source, "noise": round(noise, 4)}
-        row.update({f"w_{o}": round(float(v), 4) for o, v in zip(layout.OBJECTIVES, w, strict=True)})
-        row.update({f"score_{o}": round(float(v), 4) for o, v in zip(layout.OBJECTIVES, scores, strict=True)})
-        row.update({k: (round(float(np.mean(v)), 6) if v else "") for k, v in losses.items()})
-        return row
-
     def write_outputs(self) -> dict[str, Any]:
         s = self.state
         torch.save(s.snapshots, self.run_dir / "snapshots.pt")
+        tm = self._timing
         summary = {
             "algorithm": "apo-morl",
             "config": self.cfg.to_dict(),
             "episodes": s.episode,
             "ticks": s.ticks,
+            "selection_ticks": self.selection_ticks,
+            "selection_episodes": self.archive.episodes_run,
+            "refused_for_collisions": self.archive.refused_collision,
             "wall_s": s.wall_s,
-            "archive": s.archive.to_dict(),
+            "grid": self.grid.tolist(),
+            "archive": self.archive.to_dict(),
+            "constants": {str(k): v.tolist() for k, v in self._constants.items()},
+            "setpoint_episodes": len(s.setpoints_x),
             "hv_curve": s.hv_curve,
             "final_archive_hv": s.hv_curve[-1]["hv"] if s.hv_curve else 0.0,
+            "learner": {
+                "updates": tm["updates"],
+                "updates_per_s": tm["updates"] / tm["update_s"] if tm["update_s"] > 0 else None,
+                "env_ticks_per_s": tm["ticks"] / tm["tick_s"] if tm["tick_s"] > 0 else None,
+                "update_s": tm["update_s"],
+                "env_s": tm["tick_s"],
+            },
             "cell_config_hash": self.cell_config.config_hash(),
         }
         (self.run_dir / "run.json").write_text(json.dumps(summary, indent=2, default=float))
         return summary
+
+
+def _noise(cfg: ApoMorlConfig, episode: int, total: int) -> float:
+    span = max(1.0, cfg.noise_decay_fraction * total)
+    frac = min(1.0, episode / span)
+    return cfg.noise_start + frac * (cfg.noise_end - cfg.noise_start)

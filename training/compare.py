@@ -29,6 +29,8 @@ from training.runs import rescore, run_one
 
 log = logging.getLogger(__name__)
 REFERENCE = "apo-morl"
+BASELINE = "scripted"
+ALPHA = 0.05
 
 
 def _task(algorithm: str, seed: int, budget: str, out_dir: str) -> str:
@@ -113,6 +115,62 @@ def bootstrap_ci(a: np.ndarray, b: np.ndarray, reps: int = 10_000, seed: int = 0
     return float(np.percentile(ds, 2.5)), float(np.percentile(ds, 97.5))
 
 
+def utilities(run: dict[str, Any]) -> np.ndarray:
+    """(preferences, test episodes) utilities w . score of a run's deployed policies."""
+    prefs = np.asarray(run["front"]["preferences"], dtype=np.float64)
+    scores = np.asarray(run["front"]["scores"], dtype=np.float64)  # (P, E, 6)
+    return np.einsum("pj,pej->pe", prefs, scores)
+
+
+def paired_vs_baseline(runs: list[dict[str, Any]], base: list[dict[str, Any]], alpha: float = ALPHA) -> dict[str, Any]:
+    """Per preference: the algorithm's utility against the baseline's, paired by test seed.
+
+    For each test seed the utility is averaged over the algorithm's training seeds
+    (and the baseline's), and a two-sided paired t-test over the test seeds decides:
+    a win (significantly higher), a loss (significantly lower) or a tie.
+    """
+    a = np.mean([utilities(r) for r in runs], axis=0)  # (P, E)
+    b = np.mean([utilities(r) for r in base], axis=0)
+    rows = []
+    for p in range(a.shape[0]):
+        d = a[p] - b[p]
+        if np.ptp(d) < 1e-12:
+            # No spread (the same policy, or a constant offset): the t statistic is undefined.
+            pval = 0.0 if abs(float(d[0])) > 1e-12 else 1.0
+        else:
+            pval = float(stats.ttest_1samp(d, 0.0).pvalue)
+        verdict = "win" if pval < alpha and d.mean() > 0 else "loss" if pval < alpha and d.mean() < 0 else "tie"
+        rows.append({"diff": float(d.mean()), "p": pval, "verdict": verdict, "utility": float(a[p].mean())})
+    counts = {v: sum(r["verdict"] == v for r in rows) for v in ("win", "tie", "loss")}
+    return {"per_preference": rows, **counts, "episodes": int(a.shape[1]), "runs": len(runs)}
+
+
+def calibration(run: dict[str, Any]) -> dict[str, Any] | None:
+    """Share of (deployed archive entry x objective) whose test mean lies inside the stored 95 % CI.
+
+    Needs the run's stored estimates (APO-MORL's archive); None otherwise.
+    """
+    stored = run.get("info", {}).get("stored_estimates")
+    if not stored:
+        return None
+    labels = run["front"]["labels"]
+    scores = np.asarray(run["front"]["scores"], dtype=np.float64)
+    seen: dict[str, int] = {}
+    for i, lab in enumerate(labels):
+        seen.setdefault(lab, i)
+    inside = total = 0
+    for lab, i in seen.items():
+        est = stored.get(lab)
+        if est is None:
+            continue
+        fresh = scores[i].mean(axis=0)
+        lo = np.asarray(est["mean"]) - np.asarray(est["ci95"])
+        hi = np.asarray(est["mean"]) + np.asarray(est["ci95"])
+        inside += int(np.sum((fresh >= lo) & (fresh <= hi)))
+        total += fresh.size
+    return {"inside": inside, "pairs": total, "share": inside / total if total else None}
+
+
 def summarise(results: list[dict[str, Any]], reference: str = REFERENCE) -> dict[str, Any]:
     """Per-algorithm HV statistics and the tests against the reference algorithm."""
     by_algo: dict[str, list[dict[str, Any]]] = {}
@@ -153,6 +211,32 @@ def summarise(results: list[dict[str, Any]], reference: str = REFERENCE) -> dict
             ),
         }
     _preference_coverage(by_algo, rows)
+    base_runs = by_algo.get(BASELINE)
+    for algo, runs in by_algo.items():
+        row = rows[algo]
+        if all("scores" in r["front"] for r in runs):
+            util = np.array([utilities(r).mean() for r in runs])
+            row["utility_mean"] = float(util.mean())
+            row["utility"] = util.tolist()
+            row["collisions"] = int(sum(int(np.sum(r["front"].get("collisions", []))) for r in runs))
+            row["evaluation_episodes"] = int(sum(np.size(r["front"].get("collisions", [])) for r in runs))
+            if base_runs is not None and algo != BASELINE and all("scores" in r["front"] for r in base_runs):
+                row["vs_scripted"] = paired_vs_baseline(runs, base_runs)
+                hv_b = np.array([r["metrics"]["hypervolume"] for r in base_runs])
+                hv_a = np.array(row["hv"])
+                row["hv_vs_scripted_p"] = (
+                    float(stats.mannwhitneyu(hv_a, hv_b, alternative="two-sided").pvalue)
+                    if not (np.all(hv_a == hv_a[0]) and np.all(hv_b == hv_a[0]))
+                    else 1.0
+                )
+        row["selection_ticks_mean"] = float(np.mean([r.get("selection_ticks", 0) for r in runs]))
+        cal = [c for r in runs if (c := calibration(r)) is not None and c["pairs"]]
+        if cal:
+            row["calibration"] = {
+                "inside": sum(c["inside"] for c in cal),
+                "pairs": sum(c["pairs"] for c in cal),
+                "share": sum(c["inside"] for c in cal) / sum(c["pairs"] for c in cal),
+            }
     tests: dict[str, dict[str, Any]] = {}
     if reference in rows:
         ref = np.array(rows[reference]["hv"])

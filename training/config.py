@@ -21,8 +21,21 @@ class ApoMorlConfig:
     """training episodes (the article's 200); a tick budget, when given, stops earlier."""
     max_ticks: int | None = None
     """optional cap on 20 Hz environment ticks (the comparison budget)."""
-    action_repeat: int = 5
-    """control ticks per learner decision (4 Hz decisions over the 20 Hz cell)."""
+    setpoint_fraction: float = 0.5
+    """share of the budget (ticks, or episodes) spent on the first stage: constant set points
+    chosen by the prediction model (training.setpoints)."""
+    setpoint_initial: int = 8
+    """first-stage episodes before the model chooses: the scripted set point and a Latin hypercube."""
+    setpoint_batch: int = 5
+    """set points per later first-stage generation (one preference each; all on one seed)."""
+    setpoint_kappa: float = 1.0
+    """exploration of the first stage: w . mean + kappa * sd of the predicted scores."""
+    setpoint_trust: float = 1.0
+    """the set point each w starts RL from maximises w . mean - setpoint_trust * sd."""
+    distill_steps: int = 1500
+    """gradient steps fitting the actor's set-point part to the first stage's best set points."""
+    critic_warmup: int = 2000
+    """critic updates on the first stage's transitions before the actor moves."""
     gamma: float = 0.99
     """discount per decision."""
     tau: float = 0.005
@@ -53,11 +66,9 @@ class ApoMorlConfig:
     """target policy smoothing noise."""
     target_noise_clip: float = 0.5
     updates_per_decision: int = 1
-    """gradient steps per learner decision."""
+    """gradient steps per learner decision (0.25 s of the cell)."""
     n_step: int = 16
     """rewards summed per replayed transition before bootstrapping (16 decisions = 4 s, one pick cycle)."""
-    learning_starts: int = 50
-    """decisions of uniform random actions before learning starts (the prior makes a long warm-up unneeded)."""
     noise_start: float = 0.2
     """Gaussian exploration noise (action units) at the start (the article's epsilon 0.2)."""
     noise_end: float = 0.01
@@ -70,16 +81,14 @@ class ApoMorlConfig:
     """probability an episode uses the A2-adapted weights rather than a uniform draw."""
     a2: A2Rule = field(default_factory=A2Rule)
     """the preference adaptation rule."""
-    archive_capacity: int = 100
-    """Pareto archive size."""
     archive_every: int = 20
-    """episodes between archive evaluations (and checkpoints)."""
-    archive_preferences: int = 6
-    """preference vectors evaluated per archive round (rotated through a fixed set)."""
-    archive_episodes: int = 2
-    """held-out episodes per archive candidate."""
-    archive_initial: bool = True
-    """before training, offer the untrained actor (the scripted prior) at equal weights to the archive."""
+    """RL episodes between archive rounds (and checkpoints)."""
+    archive_round: int = 7
+    """grid preferences at which the current actor is offered per round (rotating; all at the end)."""
+    archive_episodes: int = 10
+    """selection episodes behind every stored estimate (common seeds for all candidates)."""
+    archive_screen: int = 3
+    """selection episodes after which a candidate behind the incumbent drops out."""
     checkpoint_every: int = 20
     """episodes between checkpoints."""
     seed: int = 0

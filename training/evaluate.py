@@ -1,10 +1,13 @@
 """The evaluation protocol every algorithm shares, and the front metrics.
 
-- Held-out seeds (never used in training) and a fixed set of preference vectors
-  spread over the 6-simplex (pymoo's Riesz s-energy directions).
+- Test seeds that nothing used for training or selection (training.seeds), the
+  same for every algorithm, so that results pair by seed (common random numbers).
+- Fifteen preference vectors: one objective first (0.75, the rest 0.05) for
+  each of the six, equal weights, and eight drawn uniformly from the simplex.
 - For every preference vector, each algorithm names the policy it would deploy
-  for it; that policy runs the same number of episodes on the same seeds, with
-  the vector in its observation, at 20 Hz exactly as the service runs it.
+  for it; that policy runs the same episodes, with the vector in its
+  observation, through sim_client.control exactly as the service runs it (a
+  decision every 0.25 s, the safety filter on every tick).
 - Hypervolume of the non-dominated evaluated points in the normalised objective
   space (every score in [0, 1], reference point at the origin): exact with
   moocore, cross-checked with pymoo and a Monte Carlo estimate. Also expected
@@ -16,7 +19,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any, NamedTuple, Protocol
+from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -24,18 +27,42 @@ from scipy import stats
 
 from sim_client.cell import Cell
 from sim_client.config import CellConfig
+from sim_client.control import DeployedPolicy
+from sim_client.layout import N_OBJECTIVES
+from training.interface import Deployment, Policy
 from training.pareto import non_dominated
+from training.seeds import TEST_SEEDS
 
-#: Held-out evaluation seeds (training uses seeds below 10 000; the archive's
-#: own evaluation uses 20 000+).
-EVAL_SEEDS = tuple(range(10_000, 10_100))
-ARCHIVE_SEEDS = tuple(range(20_000, 20_100))
+__all__ = ["Deployment", "Policy"]  # re-exported for the baselines
 
 
-class Policy(Protocol):
-    """The contract shared by torch policies, ONNX policies and the baselines."""
+def focus_preferences(first: float = 0.75) -> NDArray[np.float64]:
+    """One row per objective: `first` on it, the rest shared equally."""
+    rest = (1.0 - first) / (N_OBJECTIVES - 1)
+    out = np.full((N_OBJECTIVES, N_OBJECTIVES), rest)
+    np.fill_diagonal(out, first)
+    return out
 
-    def act(self, obs: NDArray[np.float32]) -> NDArray[np.float32]: ...
+
+def evaluation_preferences(n: int = 15) -> NDArray[np.float64]:
+    """The comparison's preferences: six with one objective first, equal weights, then uniform draws.
+
+    The first n rows of that list (n = 15: 6 + 1 + 8).
+    """
+    equal = np.full((1, N_OBJECTIVES), 1.0 / N_OBJECTIVES)
+    extra = max(0, n - N_OBJECTIVES - 1)
+    drawn = np.random.default_rng(11).dirichlet(np.ones(N_OBJECTIVES), size=extra)
+    rows = np.concatenate([focus_preferences(), equal, drawn])[:n]
+    return np.asarray(rows / rows.sum(axis=1, keepdims=True))
+
+
+def archive_grid(n_spread: int = 14) -> NDArray[np.float64]:
+    """APO-MORL's archive preferences: one objective first for each, equal weights, and a Riesz spread.
+
+    Not the evaluation's random draws: the spread fills the simplex between them.
+    """
+    equal = np.full((1, N_OBJECTIVES), 1.0 / N_OBJECTIVES)
+    return np.concatenate([focus_preferences(), equal, preference_set(n_spread, seed=7)])
 
 
 @dataclass(frozen=True)
@@ -43,11 +70,11 @@ class EvalProtocol:
     """How many preference points and episodes, and which seeds."""
 
     n_preferences: int = 15
-    episodes: int = 2
-    seeds: tuple[int, ...] = EVAL_SEEDS
+    episodes: int = 10
+    seeds: tuple[int, ...] = TEST_SEEDS
 
     def preferences(self) -> NDArray[np.float64]:
-        return preference_set(self.n_preferences)
+        return evaluation_preferences(self.n_preferences)
 
     def episode_seeds(self) -> tuple[int, ...]:
         return self.seeds[: self.episodes]
@@ -71,6 +98,7 @@ class Estimate(NamedTuple):
     episodes: int
     kpis: dict[str, float | None]
     scores: NDArray[np.float64]  # (episodes, 6)
+    collisions: NDArray[np.int64]  # (episodes,)
 
 
 def ci95_halfwidth(samples: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -94,35 +122,29 @@ KPI_KEYS = (
 )
 
 
+def run_episodes(
+    policy: Policy, weights: NDArray[np.float64], seeds: Sequence[int], cell: Cell
+) -> list[tuple[NDArray[np.float64], dict[str, Any]]]:
+    """(scores, KPIs) of `policy` with `weights` in its observation, one episode per seed, as deployed."""
+    stack = DeployedPolicy(cell)
+    out = []
+    for seed in seeds:
+        result = stack.run_episode(policy, seed, weights)
+        out.append((result.scores.copy(), cell.kpi.summary()))
+    return out
+
+
 def evaluate(policy: Policy, weights: NDArray[np.float64], seeds: Sequence[int], cell: Cell) -> Estimate:
     """Run `policy` with `weights` in its observation on each seed."""
-    rows, kpis = [], []
-    for seed in seeds:
-        cell.reset(seed, weights)
-        obs = cell.observation()
-        while True:
-            result = cell.step(policy.act(obs))
-            obs = cell.observation()
-            if result.terminated or result.truncated:
-                break
-        rows.append(result.scores)
-        kpis.append(cell.kpi.summary())
-    scores = np.array(rows)
+    episodes = run_episodes(policy, weights, seeds, cell)
+    scores = np.array([e[0] for e in episodes])
+    kpis = [e[1] for e in episodes]
     mean_kpis: dict[str, float | None] = {}
     for key in KPI_KEYS:
         vals = [k[key] for k in kpis if k.get(key) is not None]
         mean_kpis[key] = float(np.mean(vals)) if vals else None
-    return Estimate(scores.mean(axis=0), ci95_halfwidth(scores), len(seeds), mean_kpis, scores)
-
-
-class Deployment(NamedTuple):
-    """What an algorithm runs for a requested preference vector."""
-
-    policy: Policy
-    label: str
-    obs_weights: NDArray[np.float64] | None = None  # weights written into the observation (default: requested)
-    # The policy's action ignores the weights in its observation (a fixed action).
-    weight_blind: bool = False
+    collisions = np.array([int(k["collisions"]) for k in kpis], dtype=np.int64)
+    return Estimate(scores.mean(axis=0), ci95_halfwidth(scores), len(seeds), mean_kpis, scores, collisions)
 
 
 def _memo_key(d: Deployment) -> object:
@@ -147,6 +169,8 @@ class FrontResult(NamedTuple):
     ci95: NDArray[np.float64]
     kpis: list[dict[str, float | None]]
     labels: list[str]  # which policy served each point
+    scores: NDArray[np.float64]  # (P, episodes, 6), in protocol seed order
+    collisions: NDArray[np.int64]  # (P, episodes)
 
 
 def evaluate_front(
@@ -158,7 +182,7 @@ def evaluate_front(
     """Evaluate, at every preference vector, the policy `choose(w)` deploys for it."""
     cell = Cell(config)
     prefs = protocol.preferences()
-    points, cis, kpis, labels = [], [], [], []
+    points, cis, kpis, labels, per_episode, collisions = [], [], [], [], [], []
     done: dict[object, Estimate] = {}
     for i, w in enumerate(prefs):
         dep = choose(w)
@@ -174,9 +198,13 @@ def evaluate_front(
         cis.append(est.ci95)
         kpis.append(est.kpis)
         labels.append(label)
+        per_episode.append(est.scores)
+        collisions.append(est.collisions)
         if progress is not None:
             progress(i + 1, len(prefs))
-    return FrontResult(prefs, np.array(points), np.array(cis), kpis, labels)
+    return FrontResult(
+        prefs, np.array(points), np.array(cis), kpis, labels, np.array(per_episode), np.array(collisions)
+    )
 
 
 class HypervolumeReport(NamedTuple):

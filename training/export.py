@@ -118,8 +118,8 @@ def export_run(run_dir: Path, out_dir: Path, hidden: tuple[int, ...] | None = No
         if err > PARITY_TOLERANCE:
             raise RuntimeError(f"torch/ONNX parity {err:.2e} exceeds {PARITY_TOLERANCE:.0e} for {name}")
         files[sid] = (name, sha256_file(out_dir / name), err)
-    # Order entries by utility at equal weights, so ids read naturally in listings.
-    rows = sorted(rows, key=lambda r: -float(np.mean(r["mean"])))
+    # One entry per archive grid preference, in grid order: g00-g05 put one objective
+    # first, g06 is equal weights, the rest spread over the simplex.
     entries = []
     for i, r in enumerate(rows):
         name, digest, _ = files[int(r["snapshot"])]
@@ -127,7 +127,7 @@ def export_run(run_dir: Path, out_dir: Path, hidden: tuple[int, ...] | None = No
         w = w / w.sum()
         entries.append(
             Entry(
-                id=f"e{i:03d}-s{int(r['snapshot'])}",
+                id=f"g{int(r.get('grid', i)):02d}-s{int(r['snapshot'])}",
                 file=name,
                 sha256=digest,
                 weights=w.tolist(),
@@ -150,6 +150,9 @@ def export_run(run_dir: Path, out_dir: Path, hidden: tuple[int, ...] | None = No
             "ticks": summary["ticks"],
             "wall_s": summary["wall_s"],
             "final_archive_hv": summary.get("final_archive_hv"),
+            "selection_ticks": summary.get("selection_ticks"),
+            "selection_seeds": rows[0].get("seeds"),
+            "entry_kinds": {f"g{int(r.get('grid', i)):02d}": r.get("label", "") for i, r in enumerate(rows)},
             "parity_max_abs_error": max(e for _, _, e in files.values()),
             "run_dir": str(run_dir),
         },

@@ -37,33 +37,83 @@ class ObsNormalizer(nn.Module):
         return (obs - self.mid) * self.inv_half
 
 
-class Actor(nn.Module):
-    """pi(s, w) -> a in [-1, 1]^10. The weights w are part of the observation."""
+W_SLICE = layout.OBSERVATION.slice("weights")
 
-    def __init__(self, hidden: tuple[int, ...] = (256, 256, 256), prior: NDArray[np.floating] | None = None) -> None:
+
+class Actor(nn.Module):
+    """pi(s, w) = tanh(prior + setpoint(w) + residual(s, w)) in [-1, 1]^A; w is part of the observation.
+
+    Two parts with different jobs: `setpoint` sees only the preference weights and
+    gives the constant set point for them (the first stage fits it to the best set
+    points the prediction model knows); `residual` sees the whole state and learns
+    where a state-dependent action beats that set point (RL, with a penalty on
+    straying from it). With both last layers near zero the actor acts as `prior`.
+    """
+
+    def __init__(
+        self,
+        hidden: tuple[int, ...] = (256, 256, 256),
+        prior: NDArray[np.floating] | None = None,
+        setpoint_hidden: tuple[int, ...] = (64, 64),
+    ) -> None:
         super().__init__()
         obs_dim, act_dim = layout.OBSERVATION.size, layout.ACTION.size
         self.norm = ObsNormalizer(layout.OBSERVATION.low, layout.OBSERVATION.high)
+        self.setpoint = _mlp([layout.N_OBJECTIVES, *setpoint_hidden, act_dim])
         self.body = _mlp([obs_dim, *hidden, act_dim])
-        # The output is tanh(body + atanh(prior)): with a prior, the untrained actor
-        # already acts as the prior does, and learning moves it from there.
         logit = np.zeros(act_dim) if prior is None else np.arctanh(np.clip(prior, -0.99, 0.99))
         self.register_buffer("prior_logit", torch.as_tensor(logit, dtype=torch.float32))
-        if prior is not None:
-            last = self.body[-1]
-            assert isinstance(last, nn.Linear)
-            with torch.no_grad():
-                last.weight.mul_(0.01)
-                last.bias.zero_()
+        with torch.no_grad():
+            for net, gain in ((self.setpoint, 0.0), (self.body, 0.01 if prior is not None else 1.0)):
+                last = net[-1]
+                assert isinstance(last, nn.Linear)
+                last.weight.mul_(gain)
+                if gain != 1.0:
+                    last.bias.zero_()
 
     prior_logit: torch.Tensor
 
+    def setpoint_logit(self, w: torch.Tensor) -> torch.Tensor:
+        """The pre-tanh constant set point for weights w (no state)."""
+        out: torch.Tensor = self.prior_logit + self.setpoint(w)
+        return out
+
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return torch.tanh(self.body(self.norm(obs)) + self.prior_logit)
+        return torch.tanh(self.setpoint_logit(obs[..., W_SLICE]) + self.body(self.norm(obs)))
+
+    def make_constant(self, action: NDArray[np.floating]) -> Actor:
+        """Turn this actor into the constant policy `action` (weight-blind), in place."""
+        with torch.no_grad():
+            self.prior_logit.copy_(torch.as_tensor(np.arctanh(np.clip(action, -0.999, 0.999)), dtype=torch.float32))
+            for net in (self.setpoint, self.body):
+                last = net[-1]
+                assert isinstance(last, nn.Linear)
+                last.weight.zero_()
+                last.bias.zero_()
+        return self
 
 
-class MultiObjectiveCritic(nn.Module):
-    """Q(s, a) -> R^6: six objective heads on a shared trunk."""
+class EnsembleLinear(nn.Module):
+    """k independent linear layers applied in one batched matmul: (k, n, in) -> (k, n, out)."""
+
+    def __init__(self, k: int, n_in: int, n_out: int) -> None:
+        super().__init__()
+        bound = 1.0 / n_in**0.5  # nn.Linear's default initialisation, per member
+        self.weight = nn.Parameter(torch.empty(k, n_in, n_out).uniform_(-bound, bound))
+        self.bias = nn.Parameter(torch.empty(k, 1, n_out).uniform_(-bound, bound))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.baddbmm(self.bias, x, self.weight)
+
+
+class TwinCritic(nn.Module):
+    """Two independent multi-objective critics (clipped double Q), evaluated together.
+
+    Each is Q(s, a) -> R^6: a 2 x 128 trunk and six objective heads (one 128 -> 6
+    layer, row i is head i). The two share nothing but the batched matmuls, which
+    halve the kernel launches of an update (the learner's cost on a CPU is launches,
+    not flops).
+    """
 
     def __init__(self, trunk: tuple[int, ...] = (128, 128)) -> None:
         super().__init__()
@@ -72,25 +122,23 @@ class MultiObjectiveCritic(nn.Module):
         sizes = [obs_dim + act_dim, *trunk]
         layers: list[nn.Module] = []
         for a, b in itertools.pairwise(sizes):
-            layers += [nn.Linear(a, b), nn.ReLU()]
-        self.trunk = nn.Sequential(*layers)
-        # Six linear heads on the shared trunk, computed as one 128 -> 6 layer
-        # (row i of the weight matrix is head i).
-        self.heads = nn.Linear(trunk[-1], layout.N_OBJECTIVES)
+            layers += [EnsembleLinear(2, a, b), nn.ReLU()]
+        layers.append(EnsembleLinear(2, trunk[-1], layout.N_OBJECTIVES))
+        self.net = nn.Sequential(*layers)
 
-    def forward(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        h = self.trunk(torch.cat([self.norm(obs), action], dim=-1))
-        out: torch.Tensor = self.heads(h)
+    def both(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """(2, batch, 6): both critics' objective vectors."""
+        x = torch.cat([self.norm(obs), action], dim=-1)
+        out: torch.Tensor = self.net(x.unsqueeze(0).expand(2, -1, -1))
         return out
 
-
-class TwinCritic(nn.Module):
-    """Two independent multi-objective critics (clipped double Q against overestimation)."""
-
-    def __init__(self, trunk: tuple[int, ...] = (128, 128)) -> None:
-        super().__init__()
-        self.q1 = MultiObjectiveCritic(trunk)
-        self.q2 = MultiObjectiveCritic(trunk)
-
     def forward(self, obs: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        return self.q1(obs, action), self.q2(obs, action)
+        q = self.both(obs, action)
+        return q[0], q[1]
+
+    def q1(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """The first critic alone (the actor's objective)."""
+        x = torch.cat([self.norm(obs), action], dim=-1).unsqueeze(0)
+        for layer in self.net:
+            x = torch.baddbmm(layer.bias[:1], x, layer.weight[:1]) if isinstance(layer, EnsembleLinear) else layer(x)
+        return x[0]

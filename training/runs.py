@@ -21,8 +21,8 @@ log = logging.getLogger(__name__)
 #: Evaluation protocol per budget: preference points x episodes per point.
 PROTOCOLS: dict[str, EvalProtocol] = {
     "smoke": EvalProtocol(n_preferences=3, episodes=1),
-    "small": EvalProtocol(n_preferences=15, episodes=2),
-    "full": EvalProtocol(n_preferences=28, episodes=3),
+    "small": EvalProtocol(n_preferences=15, episodes=10),
+    "full": EvalProtocol(n_preferences=15, episodes=20),
 }
 MC_SAMPLES = 4_000_000
 
@@ -84,6 +84,7 @@ def run_one(
         "budget": budget,
         "budget_ticks": ticks,
         "ticks_used": trained.ticks,
+        "selection_ticks": trained.selection_ticks,
         "train_wall_s": train_wall,
         "eval_wall_s": eval_wall,
         "n_policies": trained.n_policies,
@@ -102,6 +103,8 @@ def run_one(
             "ci95": front.ci95.tolist(),
             "kpis": front.kpis,
             "labels": front.labels,
+            "scores": front.scores.tolist(),
+            "collisions": front.collisions.tolist(),
         },
         "machine": {"python": platform.python_version(), "machine": platform.machine(), "node": platform.node()},
         "cell_config_hash": cell_config.config_hash(),

@@ -52,9 +52,11 @@ def test_algo_smoke_budget(algo: str, tmp_path: Path) -> None:
         assert 3_000 <= result["ticks"] <= 3_400
     if algo == "apo-morl":
         run = json.loads((out / "run.json").read_text())
-        # The untrained actor (the scripted prior) is measured before the first episode.
-        assert run["hv_curve"][0]["episode"] == 0 and run["hv_curve"][0]["ticks"] == 0
-        assert run["hv_curve"][0]["hv"] > 0.0
+        # Every grid preference has an entry; the scripted set point was raced in.
+        assert len(run["archive"]) == len(run["grid"])
+        assert any(e["label"] == "scripted" for e in run["archive"]) or run["refused_for_collisions"] == 0
+        assert all(e["collisions"] == 0 for e in run["archive"])
+        assert run["selection_ticks"] > 0 and run["learner"]["updates"] > 0
         # The utility rule reuses this run: same training, another deployment.
         res = _train("apo-morl-utility", out)
         assert res.returncode == 0, res.stderr[-4000:]

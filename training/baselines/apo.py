@@ -11,10 +11,10 @@ import torch
 from numpy.typing import NDArray
 
 from training.agent import TorchPolicy
-from training.algorithms import Trained, TrainRequest
 from training.apo_morl import ApoMorlTrainer, ticks_per_episode
 from training.config import ApoMorlConfig
 from training.evaluate import Deployment
+from training.interface import Trained, TrainRequest
 from training.nets import Actor
 
 
@@ -22,13 +22,14 @@ def config_for(req: TrainRequest) -> ApoMorlConfig:
     per_episode = ticks_per_episode(req.cell_config)
     episodes = req.episodes if req.episodes is not None else max(1, req.ticks // per_episode) + 1
     cfg = ApoMorlConfig(seed=req.seed, episodes=episodes, max_ticks=None if req.episodes else req.ticks)
-    # Small budgets still get a handful of archive rounds.
+    # A handful of archive rounds over the RL stage, whatever the budget.
     expected = min(episodes, max(1, req.ticks // per_episode)) if req.episodes is None else episodes
-    cfg.archive_every = max(2, min(20, expected // 6))
-    cfg.checkpoint_every = cfg.archive_every
+    rl_episodes = max(1, round((1.0 - cfg.setpoint_fraction) * expected))
+    cfg.archive_every = max(2, min(20, rl_episodes // 4))
     if req.episodes is None and req.ticks <= 5_000:
         # Smoke budgets: exercise every code path in seconds.
-        cfg.archive_preferences, cfg.archive_episodes, cfg.archive_every = 2, 1, 1
+        cfg.archive_episodes, cfg.archive_screen, cfg.archive_every = 2, 1, 1
+        cfg.setpoint_initial, cfg.setpoint_batch, cfg.distill_steps, cfg.critic_warmup = 2, 2, 50, 20
     return cfg
 
 
@@ -38,16 +39,35 @@ def train(req: TrainRequest) -> Trained:
     if trainer.checkpoint_path.exists():
         trainer.load_checkpoint()
     summary = trainer.run(progress=req.progress)
-    entries = trainer.state.archive.to_dict()
+    entries = summary["archive"]
     deploy = make_deploy(entries, trainer.state.snapshots, cfg.actor_hidden, "nearest")
     return Trained(
         deploy,
         summary["ticks"],
         summary["wall_s"],
         summary["hv_curve"],
-        {"archive_size": len(entries), "episodes": summary["episodes"], "selection": "nearest"},
+        {
+            "archive_size": len(entries),
+            "distinct_policies": len({e["snapshot"] for e in entries}),
+            "episodes": summary["episodes"],
+            "selection": "nearest",
+            "learner": summary["learner"],
+            "refused_for_collisions": summary["refused_for_collisions"],
+            "stored_estimates": stored_estimates(entries),
+        },
         n_policies=len(entries),
+        selection_ticks=summary["selection_ticks"],
     )
+
+
+def entry_label(i: int, e: dict[str, Any]) -> str:
+    """How the evaluation names archive entry i (the label ties test results to stored estimates)."""
+    return f"entry{i}-s{e['snapshot']}-{e.get('label', '')}"
+
+
+def stored_estimates(entries: list[dict[str, Any]]) -> dict[str, dict[str, list[float]]]:
+    """Each entry's selection mean and 95 % CI, by evaluation label (for the calibration check)."""
+    return {entry_label(i, e): {"mean": e["mean"], "ci95": e["ci95"]} for i, e in enumerate(entries)}
 
 
 def make_deploy(
@@ -59,7 +79,7 @@ def make_deploy(
     """The policy store's two selection rules over an archive.
 
     nearest: the entry whose conditioning weights are nearest to w (the article's rule);
-    utility: the entry with the highest measured w . objectives (on the archive seeds).
+    utility: the entry with the highest measured w . objectives (on the selection seeds).
     """
     weights = np.array([e["weights"] for e in entries])
     means = np.array([e["mean"] for e in entries])
@@ -73,7 +93,10 @@ def make_deploy(
         scores = -np.sum((weights - w) ** 2, axis=1) if rule == "nearest" else means @ w
         i = int(np.argmax(scores))
         e = entries[i]
-        return Deployment(policies[int(e["snapshot"])], f"entry{i}-s{e['snapshot']}", np.asarray(e["weights"]))
+        label = entry_label(i, e)
+        return Deployment(
+            policies[int(e["snapshot"])], label, np.asarray(e["weights"]), weight_blind=bool(e.get("weight_blind"))
+        )
 
     return deploy
 
@@ -97,9 +120,13 @@ def reuse_with_utility(req: TrainRequest) -> Trained:
         run["hv_curve"],
         {
             "archive_size": len(run["archive"]),
+            "distinct_policies": len({e["snapshot"] for e in run["archive"]}),
             "episodes": run["episodes"],
             "selection": "utility",
             "reused_run": str(run_dir),
+            "learner": run.get("learner"),
+            "stored_estimates": stored_estimates(run["archive"]),
         },
         n_policies=len(run["archive"]),
+        selection_ticks=int(run.get("selection_ticks", 0)),
     )

@@ -1,9 +1,13 @@
-"""pymoo NSGA-II, SPEA2 and MOEA/D evolving the fixed 10-D action.
+"""pymoo NSGA-II, SPEA2 and MOEA/D evolving the constant set point.
 
-Each individual is one setting of the ten set points held for a whole episode,
+Each individual is one setting of the set points held for a whole episode,
 scored by one rollout on a training seed. The budget is the same tick budget as
-every other algorithm. For a requested preference w the deployed individual is
-the evolved one with the best w . (its training scores).
+every other algorithm. After training, the final non-dominated individuals get
+the same selection as APO-MORL's archive: each runs the selection seeds (10
+episodes, common to all), one with a collision is dropped, and for a requested
+preference w the deployed individual is the one with the best w . (its
+selection mean). Without that step an individual would be chosen on the luck of
+its one training episode.
 """
 
 from __future__ import annotations
@@ -23,11 +27,16 @@ from pymoo.optimize import minimize
 from pymoo.util.ref_dirs import get_reference_directions
 
 from sim_client.cell import Cell
+from sim_client.control import DeployedPolicy
 from sim_client.layout import ACTION, N_OBJECTIVES
 from sim_client.scripted import scripted_action
-from training.algorithms import Trained, TrainRequest
 from training.apo_morl import ticks_per_episode
-from training.evaluate import Deployment, hypervolume
+from training.evaluate import Deployment, hypervolume, run_episodes
+from training.interface import Trained, TrainRequest
+from training.seeds import SELECTION_SEEDS, train_seed
+
+#: Selection episodes per final individual (as many as behind an APO-MORL archive entry).
+SELECTION_EPISODES = 10
 
 EQUAL = np.full(N_OBJECTIVES, 1.0 / N_OBJECTIVES)
 
@@ -59,12 +68,7 @@ class CellProblem(ElementwiseProblem):
             self.unscored += 1
             out["F"] = np.ones(N_OBJECTIVES)
             return
-        policy = FixedAction(x)
-        self.cell.reset((self.seed * 7919 + self.evaluations) % 10_000, EQUAL)
-        while True:
-            r = self.cell.step(policy.act(self.cell.observation()))
-            if r.terminated or r.truncated:
-                break
+        r = DeployedPolicy(self.cell).run_episode(FixedAction(x), train_seed(self.seed, self.evaluations), EQUAL)
         self.evaluations += 1
         self.ticks += self.cell.steps
         out["F"] = 1.0 - r.scores
@@ -124,9 +128,12 @@ def train(req: TrainRequest, name: str) -> Trained:
     res = minimize(problem, algo, termination=TickBudget(req.ticks), seed=req.seed, callback=curve, verbose=False)
     wall = time.perf_counter() - t0
     xs = np.atleast_2d(res.X)
-    scores = 1.0 - np.atleast_2d(res.F)
-    policies = [FixedAction(x) for x in xs]
-    np.savez(req.out_dir / f"{name}_front.npz", x=xs, scores=scores)
+    train_scores = 1.0 - np.atleast_2d(res.F)
+    selected, scores, selection_ticks, dropped = select(xs, cell)
+    policies = [FixedAction(x) for x in selected]
+    np.savez(req.out_dir / f"{name}_front.npz", x=xs, train_scores=train_scores, selected=selected, scores=scores)
+    if not policies:
+        raise RuntimeError(f"{name}: every final individual collided on the selection seeds")
 
     def deploy(w: NDArray[np.float64]) -> Deployment:
         i = int(np.argmax(scores @ w))
@@ -137,6 +144,34 @@ def train(req: TrainRequest, name: str) -> Trained:
         problem.ticks,
         wall,
         curve.curve,
-        {"evaluations": problem.evaluations, "unscored": problem.unscored, "pop_size": pop},
+        {
+            "evaluations": problem.evaluations,
+            "unscored": problem.unscored,
+            "pop_size": pop,
+            "final_individuals": len(xs),
+            "dropped_for_collisions": dropped,
+        },
         n_policies=len(policies),
+        selection_ticks=selection_ticks,
+    )
+
+
+def select(xs: NDArray[np.float64], cell: Cell) -> tuple[NDArray[np.float64], NDArray[np.float64], int, int]:
+    """The final individuals re-run on the selection seeds: (kept set points, their mean scores, ticks, dropped)."""
+    kept, means, ticks, dropped = [], [], 0, 0
+    seeds = SELECTION_SEEDS[:SELECTION_EPISODES]
+    for x in xs:
+        episodes = run_episodes(FixedAction(x), EQUAL, seeds, cell)
+        ticks += sum(int(k["time_s"] / cell.cfg.ctrl_dt + 0.5) for _, k in episodes)
+        if any(k["collisions"] for _, k in episodes):
+            dropped += 1
+            continue
+        kept.append(x)
+        means.append(np.mean([s for s, _ in episodes], axis=0))
+    d = xs.shape[1] if xs.ndim == 2 else ACTION.size
+    return (
+        np.array(kept).reshape(-1, d),
+        np.array(means).reshape(-1, N_OBJECTIVES),
+        ticks,
+        dropped,
     )

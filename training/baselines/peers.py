@@ -25,10 +25,8 @@ from numpy.typing import NDArray
 
 from sim_client.env import SortingCellEnv
 from sim_client.layout import N_OBJECTIVES
-from training.algorithms import Trained, TrainRequest
-from training.config import ApoMorlConfig
 from training.evaluate import Deployment
-from training.wrappers import ActionRepeat
+from training.interface import Trained, TrainRequest
 
 
 class PeerPolicy:
@@ -79,9 +77,10 @@ def train(req: TrainRequest, name: str) -> Trained:
             from morl_baselines.multi_policy.gpi_pd.gpi_pd_continuous_action import GPIPDContinuousAction as Peer
     except ImportError as exc:  # pragma: no cover - depends on the optional extra
         raise RuntimeError(f"{name} needs the optional 'peers' extra: pip install -e '.[peers]' ({exc})") from exc
-    repeat = ApoMorlConfig().action_repeat
-    env = ActionRepeat(SortingCellEnv(req.cell_config, random_weights=True), repeat)
-    eval_env = ActionRepeat(SortingCellEnv(req.cell_config, random_weights=True), repeat)
+    # One env step is one decision of decision_ticks control ticks (sim_client.env).
+    repeat = req.cell_config.decision_ticks
+    env = SortingCellEnv(req.cell_config, random_weights=True)
+    eval_env = SortingCellEnv(req.cell_config, random_weights=True)
     env.reset(seed=req.seed)
     eval_env.reset(seed=req.seed + 1)
     steps = max(1, req.ticks // repeat)

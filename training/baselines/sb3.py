@@ -16,11 +16,9 @@ from stable_baselines3.common.logger import configure
 from stable_baselines3.common.noise import NormalActionNoise
 
 from sim_client.env import SortingCellEnv
-from sim_client.layout import N_OBJECTIVES
-from training.algorithms import Trained, TrainRequest
-from training.config import ApoMorlConfig
+from sim_client.layout import ACTION, N_OBJECTIVES
 from training.evaluate import Deployment, hypervolume
-from training.wrappers import ActionRepeat
+from training.interface import Trained, TrainRequest
 
 EQUAL = np.full(N_OBJECTIVES, 1.0 / N_OBJECTIVES)
 
@@ -60,15 +58,16 @@ class _Curve(BaseCallback):
         return True
 
 
-def make_env(req: TrainRequest, repeat: int) -> Any:
+def make_env(req: TrainRequest) -> Any:
+    # One env step is one decision of decision_ticks control ticks (sim_client.env).
     env = SortingCellEnv(req.cell_config, weights=EQUAL)
-    return LinearReward(ActionRepeat(env, repeat), weight=EQUAL)
+    return LinearReward(env, weight=EQUAL)
 
 
 def train(req: TrainRequest, name: str) -> Trained:
     torch.set_num_threads(1)
-    repeat = ApoMorlConfig().action_repeat
-    env = make_env(req, repeat)
+    repeat = req.cell_config.decision_ticks
+    env = make_env(req)
     env.reset(seed=req.seed)
     steps = max(1, req.ticks // repeat)
     common: dict[str, Any] = {"seed": req.seed, "verbose": 0, "device": "cpu"}
@@ -76,7 +75,7 @@ def train(req: TrainRequest, name: str) -> Trained:
     if name == "ppo":
         model = PPO("MlpPolicy", env, n_steps=min(1024, max(64, steps // 4)), batch_size=64, **common)
     elif name == "ddpg":
-        noise = NormalActionNoise(np.zeros(10), 0.1 * np.ones(10))
+        noise = NormalActionNoise(np.zeros(ACTION.size), 0.1 * np.ones(ACTION.size))
         model = DDPG(
             "MlpPolicy", env, action_noise=noise, buffer_size=100_000, learning_starts=min(1000, steps // 8), **common
         )

@@ -6,8 +6,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from sim_client.scripted import ScriptedPolicy
-from training.algorithms import Trained, TrainRequest
 from training.evaluate import Deployment
+from training.interface import Trained, TrainRequest
 
 
 def train(req: TrainRequest) -> Trained:

@@ -1,0 +1,98 @@
+"""The raced archive on synthetic candidates: honest estimates, no lucky entrants, no collisions."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from training.racing import Candidate, Episode, RacingArchive
+
+GRID = np.array([[0.75] + [0.05] * 5, [1 / 6] * 6])
+SEEDS = tuple(range(20))
+
+
+class Fake:
+    """Synthetic candidates: a true mean score vector per snapshot, plus per-seed noise.
+
+    `lucky` snapshots score `bonus` higher on the first `lucky_n` seeds only: what a
+    2-episode estimate would believe, and what fresh episodes would not confirm.
+    """
+
+    def __init__(self, means: dict[int, float], lucky: dict[int, float] | None = None, lucky_n: int = 2) -> None:
+        self.means, self.lucky, self.lucky_n = means, lucky or {}, lucky_n
+        self.collide: set[int] = set()
+        self.calls: list[tuple[int, int | None, int]] = []
+
+    def __call__(self, cand: Candidate, g: int | None, seeds: Sequence[int]) -> list[Episode]:
+        self.calls.append((cand.snapshot, g, len(seeds)))
+        out = []
+        for seed in seeds:
+            noise = np.random.default_rng(1000 * cand.snapshot + seed).normal(0.0, 0.01, 6)
+            bonus = self.lucky.get(cand.snapshot, 0.0) if seed < self.lucky_n else 0.0
+            scores = np.clip(self.means[cand.snapshot] + bonus + noise, 0.0, 1.0)
+            out.append(Episode(scores, int(cand.snapshot in self.collide), {"placed_ok": 12}))
+        return out
+
+
+def test_stored_estimates_come_from_every_selection_episode() -> None:
+    fake = Fake({1: 0.5})
+    arch = RacingArchive(GRID, SEEDS, episodes=10, screen=3)
+    assert arch.offer(Candidate(1, weight_blind=True), fake) == [0, 1]
+    for _, e in arch.filled:
+        assert e.measured.n == 10
+    # Weight-blind: measured once (3 + 7 episodes), raced at both grid preferences.
+    assert sum(n for _, _, n in fake.calls) == 10
+
+
+def test_a_lucky_two_episode_candidate_is_kept_out() -> None:
+    # Snapshot 2 is truly worse than the incumbent (0.45 < 0.5) but 0.2 better on the
+    # first two seeds: on 2 episodes it would enter, on 10 it does not.
+    fake = Fake({1: 0.5, 2: 0.45}, lucky={2: 0.2})
+    two = RacingArchive(GRID, SEEDS, episodes=2, screen=1)
+    two.offer(Candidate(1, weight_blind=True), fake)
+    assert two.offer(Candidate(2, weight_blind=True), fake) != []  # what 2 episodes would do
+    ten = RacingArchive(GRID, SEEDS, episodes=10, screen=3)
+    ten.offer(Candidate(1, weight_blind=True), fake)
+    assert ten.offer(Candidate(2, weight_blind=True), fake) == []
+    assert {e.candidate.snapshot for _, e in ten.filled} == {1}
+
+
+def test_a_screened_out_candidate_costs_only_the_screen() -> None:
+    fake = Fake({1: 0.6, 3: 0.3})
+    arch = RacingArchive(GRID, SEEDS, episodes=10, screen=3)
+    arch.offer(Candidate(1, weight_blind=True), fake)
+    fake.calls.clear()
+    assert arch.offer(Candidate(3, weight_blind=True), fake) == []
+    assert sum(n for _, _, n in fake.calls) == 3
+
+
+def test_a_colliding_candidate_is_refused_even_if_better() -> None:
+    fake = Fake({1: 0.5, 4: 0.9})
+    fake.collide.add(4)
+    arch = RacingArchive(GRID, SEEDS, episodes=10, screen=3)
+    arch.offer(Candidate(1, weight_blind=True), fake)
+    assert arch.offer(Candidate(4, weight_blind=True), fake) == []
+    assert arch.refused_collision == 1
+    assert all(e.candidate.snapshot == 1 for _, e in arch.filled)
+
+
+def test_a_better_conditioned_candidate_wins_only_where_it_was_measured() -> None:
+    fake = Fake({1: 0.5, 5: 0.6})
+    arch = RacingArchive(GRID, SEEDS, episodes=10, screen=3)
+    arch.offer(Candidate(1, weight_blind=True), fake)
+    assert arch.offer(Candidate(5, weight_blind=False), fake, grids=[1]) == [1]
+    assert arch.elites[0] is not None and arch.elites[0].candidate.snapshot == 1
+    assert arch.elites[1] is not None and arch.elites[1].candidate.snapshot == 5
+    # Measured with grid preference 1 in its observation.
+    assert (5, 1, 3) in fake.calls
+
+
+def test_entries_carry_mean_ci_and_per_seed_scores() -> None:
+    fake = Fake({1: 0.5})
+    arch = RacingArchive(GRID, SEEDS, episodes=10, screen=3)
+    arch.offer(Candidate(1, weight_blind=True, label="scripted"), fake)
+    row = arch.to_dict()[0]
+    assert row["episodes"] == 10 and len(row["scores"]) == 10 and row["seeds"] == list(SEEDS[:10])
+    assert np.all(np.array(row["ci95"]) > 0)
+    np.testing.assert_allclose(row["mean"], np.mean(row["scores"], axis=0))

@@ -1,0 +1,27 @@
+"""Every episode seed the trainer and the evaluation use, from one place.
+
+Three disjoint ranges, so that no episode that trained a policy or chose it
+also judges it:
+
+- training episodes: below 10 000 (`train_seed`);
+- selection (the archive's racing and the baselines' final re-evaluation):
+  20 000 - 29 999, the same seeds for every candidate (common random numbers);
+- test (the comparison and the calibration check): 60 000 and up, never used
+  for anything else. The range 10 000 - 19 999 held the test seeds of the
+  first comparison; it is retired rather than reused.
+"""
+
+from __future__ import annotations
+
+from typing import Final
+
+TRAIN_LIMIT: Final = 10_000
+SELECTION_SEEDS: Final = tuple(range(20_000, 20_100))
+TEST_SEEDS: Final = tuple(range(60_000, 60_100))
+#: The default archive's calibration check: fresh seeds beyond the test range.
+CALIBRATION_SEEDS: Final = tuple(range(70_000, 70_100))
+
+
+def train_seed(run_seed: int, index: int) -> int:
+    """Seed of the index-th training episode (or rollout) of a run: spread, and below TRAIN_LIMIT."""
+    return (run_seed * 7919 + index) % TRAIN_LIMIT
