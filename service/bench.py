@@ -62,8 +62,9 @@ class BenchConfig:
 
 
 def summarise(values_s: list[float] | NDArray[np.float64]) -> dict[str, float]:
-    """Percentiles in milliseconds (and the sample count)."""
+    """Percentiles in milliseconds (and the sample count); NaN marks a tick with nothing to count."""
     v = np.asarray(values_s, dtype=np.float64) * 1000.0
+    v = v[~np.isnan(v)]
     if v.size == 0:
         return {"n": 0}
     out = {f"p{q:g}": float(np.percentile(v, q)) for q in QUANTILES}
@@ -396,7 +397,11 @@ async def _collector(client: httpx.AsyncClient, start_tick: int, until: float, l
             await asyncio.sleep(min(10.0, max(0.0, until - loop.time())))
         r = (await client.get("/api/v1/loop/samples", params={"since_tick": last})).json()
         n = len(r["compute_s"])
-        load.ticks += list(zip(r["compute_s"], r["lateness_s"], r["inference_s"], strict=True))
+        # Inference only on the ticks the policy decided; the others held its action.
+        load.ticks += [
+            (c, late, inf if dec else float("nan"))
+            for c, late, inf, dec in zip(r["compute_s"], r["lateness_s"], r["inference_s"], r["decided"], strict=True)
+        ]
         load.switches += [(s["interface"], s["latency_s"]) for s in r["switches"]]
         last = r["first_tick"] + n - 1 if n else last
         with contextlib.suppress(httpx.HTTPError, ValueError):

@@ -31,7 +31,7 @@ from service.metrics import Metrics
 from service.settings import Role, Settings
 from sim_client import layout
 from sim_client.cell import Cell
-from sim_client.safety import filter_action
+from sim_client.control import DeployedPolicy
 from sim_client.scripted import scripted_action
 
 log = logging.getLogger(__name__)
@@ -134,6 +134,33 @@ class TickResult:
     compute_s: float
     inference_s: float
     fallback: str | None
+    decided: bool  # the policy ran this tick (every decision_ticks, or at once after a switch)
+
+
+class _GuardedPolicy:
+    """The selected entry behind the act() contract, with the scripted action as its fallback.
+
+    An exception or a non-finite action from ONNX Runtime is replaced by the fallback
+    for that decision, and `reason` says why.
+    """
+
+    def __init__(self, fallback: NDArray[np.float32]) -> None:
+        self.fallback = fallback
+        self.selection: Selection | None = None
+        self.reason: str | None = None
+
+    def act(self, obs: NDArray[np.float32]) -> NDArray[np.float32]:
+        assert self.selection is not None
+        try:
+            action = self.selection.act(obs)
+        except Exception:
+            log.exception("inference failed for %s", self.selection.id)
+            self.reason = "inference_error"
+            return self.fallback
+        if not np.all(np.isfinite(action)):
+            self.reason = "non_finite"
+            return self.fallback
+        return action
 
 
 class Runtime:
@@ -147,6 +174,10 @@ class Runtime:
         self.audit = audit
         self.metrics = metrics
         self.cell = cell or Cell()
+        # Decisions every decision_ticks, held in between, the safety filter in the cell:
+        # the same stack the trainer evaluates with (sim_client.control).
+        self.stack = DeployedPolicy(self.cell)
+        self._guard = _GuardedPolicy(scripted_action())
         self.adapter = ContextAdapter()
         self.requested = np.full(layout.N_OBJECTIVES, 1.0 / layout.N_OBJECTIVES)
         self.context = ProductionContext()
@@ -165,7 +196,7 @@ class Runtime:
         self._inference: deque[float] = deque(maxlen=WINDOW)
         self._switch_latency: deque[float] = deque(maxlen=200)
         # Raw samples for the latency benchmark: 20 minutes of ticks, the last 5000 switches.
-        self.samples: deque[tuple[int, float, float, float]] = deque(maxlen=SAMPLES)
+        self.samples: deque[tuple[int, float, float, float, bool]] = deque(maxlen=SAMPLES)
         self.switch_samples: deque[tuple[int, str, float]] = deque(maxlen=5000)
         self.counts = {"ticks": 0, "late": 0, "missed": 0, "fallbacks": 0, "switches": 0, "rejected": 0}
         self.totals = {
@@ -177,10 +208,10 @@ class Runtime:
             "energy_j": 0.0,
             "episodes": 0.0,
         }
-        self._fallback_action = scripted_action()
+        self._held_fallback: str | None = None
         self.last_switch: dict[str, Any] | None = None
         self._tasks: set[asyncio.Task[Any]] = set()
-        self.cell.reset(self._seed, self.selection.entry.weights)
+        self.stack.reset(self._seed, self.selection.entry.weights)
         d = self.cell.data
         self.render_state = RenderState(0.0, d.qpos.copy(), d.mocap_pos.copy(), d.mocap_quat.copy())
         self.metrics.set_active_entry(self.selection.id, store.active.archive_id)
@@ -392,36 +423,22 @@ class Runtime:
         t0 = time.perf_counter()
         cell = self.cell
         if switch is not None:
+            # A new entry (or new weights) decides at once instead of waiting out the hold.
             cell.set_weights(selection.entry.weights)
-        obs = cell.observation()
-        fallback: str | None = None
-        ti = time.perf_counter()
-        try:
-            action = selection.act(obs)
-            if not np.all(np.isfinite(action)):
-                fallback = "non_finite"
-        except Exception:
-            log.exception("inference failed for %s", selection.id)
-            fallback = "inference_error"
-            action = self._fallback_action
-        inference = time.perf_counter() - ti
-        if fallback is not None:
-            action = self._fallback_action
-        verdict = filter_action(action, cell.data.qpos[:6], cell.person_radius)
-        stop = verdict.protective_stop or state != "running"
-        result = cell.step(
-            verdict.action,
-            protective_stop=stop,
-            speed_scale=verdict.speed_scale,
-            belt_cap=0.0 if state != "running" else verdict.belt_cap,
-        )
-        if result.terminated or result.truncated:
+            self.stack.decide_next()
+        guard = self._guard
+        guard.selection, guard.reason = selection, None
+        stop = state != "running"
+        out = self.stack.tick(guard, protective_stop=stop)
+        fallback = guard.reason if out.decided else self._held_fallback
+        self._held_fallback = fallback
+        if out.result.terminated or out.result.truncated:
             self._close_episode()
-        snap = self._snapshot(selection, state, verdict.reduced, stop, fallback is not None)
+        snap = self._snapshot(selection, state, cell.reduced_speed, cell.protective_stop, fallback is not None)
         d = cell.data
         # A copy for the page's cell view: a renderer thread reads it, never the live data.
         self.render_state = RenderState(cell.time, d.qpos.copy(), d.mocap_pos.copy(), d.mocap_quat.copy())
-        return TickResult(snap, time.perf_counter() - t0, inference, fallback)
+        return TickResult(snap, time.perf_counter() - t0, out.inference_s, fallback, out.decided)
 
     def _close_episode(self) -> None:
         k = self.cell.kpi
@@ -430,7 +447,7 @@ class Runtime:
         self.totals["energy_j"] += k.energy
         self.totals["episodes"] += 1
         self._episode += 1
-        self.cell.reset(self._seed + self._episode, self.selection.entry.weights)
+        self.stack.reset(self._seed + self._episode, self.selection.entry.weights)
 
     def _snapshot(
         self, selection: Selection, state: RunState, reduced: bool, stop: bool, fallback: bool
@@ -492,10 +509,12 @@ class Runtime:
         if result is None:
             return
         self._compute.append(result.compute_s)
-        self._inference.append(result.inference_s)
-        self.samples.append((self.counts["ticks"], result.compute_s, lateness, result.inference_s))
+        # Inference runs on decision ticks only; a hold tick has none to report.
+        if result.decided:
+            self._inference.append(result.inference_s)
+            m.inference.observe(result.inference_s)
+        self.samples.append((self.counts["ticks"], result.compute_s, lateness, result.inference_s, result.decided))
         m.tick_compute.observe(result.compute_s)
-        m.inference.observe(result.inference_s)
         m.fallback_active.set(1 if result.fallback else 0)
         if result.fallback:
             self.counts["fallbacks"] += 1

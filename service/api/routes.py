@@ -133,6 +133,7 @@ async def loop_samples(rt: RuntimeDep, _: Viewer, since_tick: Annotated[int, Que
         compute_s=[s[1] for s in ticks],
         lateness_s=[s[2] for s in ticks],
         inference_s=[s[3] for s in ticks],
+        decided=[s[4] for s in ticks],
         switches=[SwitchSample(tick=t, interface=i, latency_s=v) for t, i, v in rt.switch_samples if t > since_tick],
         counts={k: float(v) for k, v in rt.counts.items()},
     )

@@ -113,6 +113,7 @@ class LoopSamples(BaseModel):
     first_tick: int = Field(description="tick of the first sample returned")
     compute_s: list[float]
     lateness_s: list[float]
-    inference_s: list[float]
+    inference_s: list[float] = Field(description="policy inference of each tick, 0 on a tick that held its action")
+    decided: list[bool] = Field(description="whether the policy ran on each tick (every decision_ticks)")
     switches: list[SwitchSample]
     counts: dict[str, float]
