@@ -208,6 +208,7 @@ class Cell:
         self.protective_stop = False
         self.reduced_speed = False
         self.safety_radius = 3.0
+        self._override = True
         self._belt_held = False
         mujoco.mj_forward(m, d)
 
@@ -323,18 +324,30 @@ class Cell:
         if protective_stop:
             belt = 0.0  # a stopped cell stops its conveyor too
         self._update_belt(0.0 if cmd.belt_hold else belt)
+        # The reduced speed caps every joint at scale x the policy's limit. For a move
+        # (position mode) the cap is a speed override on the path the policy's limits
+        # planned, so the arm slows down along that path (sim_client.motion); tracking
+        # a part (velocity mode) and a protective stop plan with the limit itself.
+        override = not (cmd.brake or cmd.velocity_mode)
+        if override != self._override:
+            self.interp.rebase(1.0)
+            self._override = override
         if cmd.brake:
             speed, accel_scale = np.ones(6), np.ones(6)
-        elif scale < 1.0:
-            # The reduced limit applies now, and the arm brakes to it with its full
-            # acceleration, not with the policy's gentler one.
-            speed, accel_scale = settings.speed * scale, np.ones(6)
+        elif cmd.velocity_mode:
+            speed = settings.speed * scale
+            accel_scale = np.ones(6) if scale < 1.0 else settings.speed
         else:
             speed, accel_scale = settings.speed, settings.speed
         if cmd.velocity_mode:
+            self.interp.rate_target = 1.0
             self.interp.plan_velocity(cmd.qd_target, speed, accel_scale)
         else:
             self.interp.plan(cmd.q_target, cmd.qd_target, speed, cmd.min_duration, accel_scale)
+            if override and scale < 1.0:
+                self.interp.cap_rate(settings.speed * scale * specs.JOINT_SPEED_LIMIT, cfg.ctrl_dt)
+            else:
+                self.interp.rate_target = 1.0
         self.interp.sample(self._times, self._sp_pos, self._sp_vel, self._sp_acc)
         self._grip_force = settings.grip_force
         m.actuator_forcerange[self._jaw_act] = (-settings.grip_force, settings.grip_force)

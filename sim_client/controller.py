@@ -470,7 +470,9 @@ class PickPlaceController:
         job = self.job
         assert job is not None
         if job.lead <= 0.0 and s.t - job.started < self.ctrl_dt:
-            job.lead = self._meeting_time(here, job.yaw, s.belt_speed, cfg.speed, interp, s.q_setpoint)
+            # The interpolator plays the override itself: estimate with the unreduced speed.
+            held = cfg.speed / max(self._scale, 1e-3)
+            job.lead = self._meeting_time(here, job.yaw, s.belt_speed, held, interp, s.q_setpoint)
         # The point stays put as the part rides towards it. The offset v / K is where
         # the tracking servo starts from rest without lagging.
         job.lead = max(0.0, job.lead - self.ctrl_dt)

@@ -1,10 +1,17 @@
-"""Joint trajectory generation: a jerk-limited online interpolator (Ruckig).
+"""Joint trajectory generation: a jerk-limited online interpolator (Ruckig) with a speed override.
 
 Each control tick the controller hands over a joint target (position and
 velocity) and the limits of that tick. Ruckig plans a time-optimal,
 time-synchronised trajectory from the current set point under those limits,
 and the cell samples it at every physics step, as a robot controller's
 interpolator does between its 20 Hz commands.
+
+The safety filter's reduced speed is a *speed override*: the trajectory is
+planned with the policy's limits and played back slower (`rate`), so the arm
+stays on the path it planned. Replanning with a lower velocity limit instead
+makes Ruckig brake each joint on its own, which bends the path; a transport
+at full speed dipped 80 mm into a station table that way when someone came in.
+The override's rate falls no faster than the joints' acceleration limits allow.
 """
 
 from __future__ import annotations
@@ -24,12 +31,19 @@ from sim_client import specs
 ACCEL_LIMIT: Final = np.array([8.0, 8.0, 8.0, 12.0, 12.0, 12.0])
 JERK_LIMIT: Final = np.array([400.0, 400.0, 400.0, 800.0, 800.0, 800.0])
 MIN_TIME_SCALE: Final = 0.1
+#: The override never stops time altogether (a protective stop brakes by planning).
+MIN_RATE: Final = 0.01
 
 Vec = NDArray[np.float64]
 
 
 class JointInterpolator:
-    """Online jerk-limited trajectory from the current set point to a moving target."""
+    """Online jerk-limited trajectory from the current set point to a moving target.
+
+    `pos`, `vel`, `acc` are the set point in real time. The trajectory lives in
+    path time; `rate` (d path time / d real time) is the speed override, which
+    follows `rate_target` (set by the cell each tick) at a bounded slew.
+    """
 
     def __init__(self, n_dof: int = 6) -> None:
         self._otg = ruckig.Ruckig(n_dof)
@@ -43,6 +57,11 @@ class JointInterpolator:
         self.remaining = 0.0
         self.fallbacks = 0
         self.failures = 0
+        self.rate = 1.0
+        self.rate_target = 1.0
+        self._vel_path = np.zeros(n_dof)
+        self._acc_path = np.zeros(n_dof)
+        self._end: tuple[float, float, Vec, Vec] = (0.0, 1.0, np.zeros(n_dof), np.zeros(n_dof))
         self._holding = False
 
     def reset(self, q: Vec) -> None:
@@ -50,35 +69,74 @@ class JointInterpolator:
         self.pos = np.array(q, dtype=np.float64)
         self.vel = np.zeros(self.n_dof)
         self.acc = np.zeros(self.n_dof)
+        self._vel_path = np.zeros(self.n_dof)
+        self._acc_path = np.zeros(self.n_dof)
+        self.rate = self.rate_target = 1.0
         self.remaining = 0.0
+        self._holding = False
 
     def plan(
         self, target_pos: Vec, target_vel: Vec, speed: Vec, min_duration: float = 0.0, accel: Vec | None = None
     ) -> float:
-        """Plan from the current set point; returns the time to reach the target.
+        """Plan from the current set point; returns the (real) time to reach the target.
 
         `min_duration` stretches the trajectory so that it arrives no earlier,
         which is how the arm meets a moving part at the part's own time. `accel`
-        overrides the acceleration and jerk scale (by default they follow `speed`):
-        a safety filter lowers the speed limit but brakes with the full limits.
+        overrides the acceleration and jerk scale (by default they follow `speed`).
         """
-        self._inp.minimum_duration = min_duration if min_duration > 0 else None
+        r = self._rate_for_planning()
+        self._inp.minimum_duration = min_duration * r if min_duration > 0 else None
         try:
-            return self._calculate(target_pos, target_vel, speed, self._traj, commit=True, accel=accel)
+            return self._calculate(target_pos, np.asarray(target_vel) / r, speed, self._traj, True, accel) / r
         finally:
             self._inp.minimum_duration = None
 
     def plan_velocity(self, target_vel: Vec, speed: Vec, accel: Vec | None = None) -> float:
         """Plan towards a joint velocity (velocity interface): used to track moving parts."""
+        r = self._rate_for_planning()
         self._inp.control_interface = ruckig.ControlInterface.Velocity
         try:
-            return self._calculate(self.pos, target_vel, speed, self._traj, commit=True, accel=accel)
+            return self._calculate(self.pos, np.asarray(target_vel) / r, speed, self._traj, True, accel) / r
         finally:
             self._inp.control_interface = ruckig.ControlInterface.Position
 
     def duration(self, target_pos: Vec, target_vel: Vec, speed: Vec) -> float:
-        """Time the trajectory to this target would take, without committing to it."""
-        return self._calculate(target_pos, target_vel, speed, self._probe, commit=False)
+        """Real time the trajectory to this target would take, without committing to it."""
+        r = self._rate_for_planning()
+        return self._calculate(target_pos, np.asarray(target_vel) / r, speed, self._probe, False) / r
+
+    def cap_rate(self, cap: Vec, horizon: float) -> None:
+        """Set the override so that no joint's real velocity exceeds cap over the next `horizon` s.
+
+        A speed limit applied this way keeps the arm on its planned path: the
+        trajectory (planned with the policy's own limits) is played back only as
+        much slower as the limit needs, where the path is fast, and at full rate
+        where it is slow anyway.
+        """
+        traj = self._traj
+        if self._holding:
+            self.rate_target = 1.0
+            return
+        tau = np.linspace(0.0, horizon, 4)
+        v = np.array([traj.at_time(min(t, traj.duration))[1] for t in tau.tolist()])
+        v = np.vstack([v, self._vel_path])
+        peak = np.max(np.abs(v), axis=0)
+        self.rate_target = float(min(1.0, np.min(np.asarray(cap) / np.maximum(peak, 1e-9))))
+
+    def rebase(self, rate: float) -> None:
+        """Re-express the current set point at another override rate (the path velocity is real / rate).
+
+        Position stays; only how path time maps to real time changes, so the set
+        point's real velocity and acceleration are continuous.
+        """
+        r = max(MIN_RATE, float(rate))
+        self._vel_path = self.vel / r
+        self._acc_path = self.acc / (r * r)
+        self.rate = self.rate_target = r
+
+    def _rate_for_planning(self) -> float:
+        # Targets and durations are given in real time; the plan is in path time.
+        return max(MIN_RATE, self.rate_target)
 
     def _calculate(
         self,
@@ -97,8 +155,8 @@ class JointInterpolator:
         vmax = s * specs.JOINT_SPEED_LIMIT
         inp = self._inp
         inp.current_position = self.pos.tolist()
-        inp.current_velocity = self.vel.tolist()
-        inp.current_acceleration = self.acc.tolist()
+        inp.current_velocity = self._vel_path.tolist()
+        inp.current_acceleration = self._acc_path.tolist()
         inp.target_position = np.asarray(target_pos, dtype=np.float64).tolist()
         # A target velocity above this tick's limit is not reachable: cap it.
         inp.target_velocity = np.clip(target_vel, -0.95 * vmax, 0.95 * vmax).tolist()
@@ -119,7 +177,7 @@ class JointInterpolator:
                     continue
                 if result in (ruckig.Result.Working, ruckig.Result.Finished):
                     if commit:
-                        self.remaining = float(traj.duration)
+                        self.remaining = float(traj.duration) / self._rate_for_planning()
                         self.fallbacks += int(relax > 1.0 or sync != ruckig.Synchronization.Time)
                         self._holding = False
                     return float(traj.duration)
@@ -131,29 +189,54 @@ class JointInterpolator:
             self.remaining = 0.0
         return 0.0
 
+    def _rates(self, n: int, dt: float) -> Vec:
+        """The override's rate at each of the next n steps, slewing towards rate_target.
+
+        The slew keeps the deceleration it adds (d rate/dt times the path velocity)
+        within the joints' acceleration limits.
+        """
+        v = np.abs(self._vel_path)
+        slew = float(np.min(ACCEL_LIMIT / np.maximum(v, 1e-6)))
+        target = max(MIN_RATE, self.rate_target)
+        steps = np.arange(1, n + 1) * slew * dt
+        if target < self.rate:
+            return np.maximum(self.rate - steps, target)
+        return np.minimum(self.rate + steps, target)
+
     def sample(self, times: Vec, out_pos: Vec, out_vel: Vec, out_acc: Vec) -> None:
-        """Fill set points at `times` (s from now, increasing); beyond the end the target is held."""
+        """Fill set points at `times` (s from now, evenly spaced); beyond the end the target is held."""
         if self._holding:
             out_pos[:] = self.pos
             out_vel[:] = 0.0
             out_acc[:] = 0.0
+            self._end = (0.0, self.rate, np.zeros(self.n_dof), np.zeros(self.n_dof))
             return
+        n = len(times)
+        dt = float(times[0])
+        rates = self._rates(n, dt)
+        rate_dot = np.diff(np.concatenate([[self.rate], rates])) / dt
+        tau = np.cumsum(rates * dt)  # path time at each step
         traj = self._traj
         dur = traj.duration
         at = traj.at_time
-        rows = np.array([at(t if t < dur else dur) for t in times.tolist()])  # (n, 3, dof)
-        out_pos[:] = rows[:, 0]
-        out_vel[:] = rows[:, 1]
-        out_acc[:] = rows[:, 2]
-        late = times > dur
+        rows = np.array([at(t if t < dur else dur) for t in tau.tolist()])  # (n, 3, dof)
+        pos, vel_path, acc_path = rows[:, 0], rows[:, 1].copy(), rows[:, 2].copy()
+        late = tau > dur
         if late.any():
             # Past the end the target keeps moving at its final velocity.
-            out_pos[late] += out_vel[late] * (times[late] - dur)[:, None]
-            out_acc[late] = 0.0
+            pos[late] += vel_path[late] * (tau[late] - dur)[:, None]
+            acc_path[late] = 0.0
+        out_pos[:] = pos
+        out_vel[:] = rates[:, None] * vel_path
+        out_acc[:] = (rates * rates)[:, None] * acc_path + rate_dot[:, None] * vel_path
+        self._end = (float(tau[-1]), float(rates[-1]), vel_path[-1].copy(), acc_path[-1].copy())
 
     def advance(self, dt: float, pos: Vec, vel: Vec, acc: Vec) -> None:
         """Make the state at the end of the tick the new current set point."""
+        tau, rate, vel_path, acc_path = self._end
         self.pos = pos.copy()
         self.vel = vel.copy()
         self.acc = acc.copy()
-        self.remaining = max(0.0, self.remaining - dt)
+        self._vel_path, self._acc_path, self.rate = vel_path, acc_path, rate
+        left = max(0.0, float(self._traj.duration) - tau) if not self._holding else 0.0
+        self.remaining = left / max(MIN_RATE, rate)

@@ -15,9 +15,10 @@ scanner's reading that the service passes in) and:
   the arm brakes, so the arm is already slow when someone enters the zone;
 - never raises a limit the policy asked for.
 
-The speed limit drops at once; the interpolator brakes to it with the full
-acceleration and jerk limits (`accel_override`), not with the policy's gentler
-ones, which is what bounds the time above 250 mm/s (docs/service.md).
+The speed limit drops at once. A move in progress slows down along its own path
+(a speed override in sim_client.motion, at the joints' full acceleration), so
+the reduction never bends it into a table; tracking a part brakes with the full
+acceleration too. That is what bounds the time above 250 mm/s.
 """
 
 from __future__ import annotations
@@ -38,10 +39,12 @@ REDUCED_BELT_SPEED: Final = 0.2
 HUMAN_SPEED: Final = 1.6
 #: Reaction time: the filter acts on the next 50 ms tick, s.
 REACTION_TIME: Final = 0.05
-#: Time to brake the TCP from the fastest it reaches at full speed to 250 mm/s
-#: with the UR5's joint acceleration and jerk limits, s (docs/service.md derives it
-#: and tests/sim_client/test_safety.py measures it).
-BRAKE_TIME: Final = 0.2
+#: Time to brake the TCP from the fastest it reaches at full speed to 250 mm/s, s.
+#: Derived: a joint at 180 deg/s (pi rad/s) under its 8 rad/s^2 limit sheds the
+#: 1 - 0.25 / 1.1 of its speed that a 1.1 m/s TCP must lose in 0.30 s; measured
+#: (full speed, the field entered at the TCP's fastest, 24 seeds): at most 0.30 s
+#: from the tick the reading changes, reaction included (docs/sim.md).
+BRAKE_TIME: Final = 0.25
 #: Radius at which the reduced speed starts: the collaborative zone plus the
 #: distance a person covers during the reaction and braking time.
 WARNING_RADIUS: Final = specs.COLLABORATIVE_RADIUS + HUMAN_SPEED * (REACTION_TIME + BRAKE_TIME)

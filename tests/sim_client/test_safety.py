@@ -41,7 +41,7 @@ def test_reduced_mode_keeps_a_slower_setting_slower() -> None:
 
 def test_warning_field_reaches_beyond_the_collaborative_zone_by_the_braking_distance() -> None:
     assert WARNING_RADIUS > specs.COLLABORATIVE_RADIUS
-    assert pytest.approx(1.0 + 1.6 * (0.05 + 0.2)) == WARNING_RADIUS
+    assert pytest.approx(1.0 + 1.6 * (0.05 + 0.25)) == WARNING_RADIUS
 
 
 def test_restricted_zone_stops() -> None:
