@@ -97,61 +97,90 @@ def machine() -> dict[str, Any]:
 
 
 # --- inference ---------------------------------------------------------------------
-def _mlp_weights(path: Path) -> list[tuple[str, Any]]:
-    """The graph as a chain of (op, constant) steps; refuses anything but an MLP chain."""
-    import onnx
-    from onnx import numpy_helper
+#: One graph step: (op, input names, output name, attribute values).
+Step = tuple[str, list[str], str, dict[str, Any]]
+_OPS = ("Gemm", "MatMul", "Add", "Sub", "Mul", "Relu", "Tanh", "Slice")
 
-    model = onnx.load(path)
-    g = model.graph
-    consts = {i.name: numpy_helper.to_array(i) for i in g.initializer}
+
+def _graph_program(path: Path) -> tuple[list[Step], dict[str, Any], str, str]:
+    """The graph as straight-line steps over named values, with its constants.
+
+    Policies are small dataflow graphs (the actor adds a set-point branch on the weights
+    to a residual on the whole state), so the floor runs them step by step; any op
+    outside the few an MLP policy uses is refused with its name.
+    """
+    import onnx
+    from onnx import helper, numpy_helper
+
+    g = onnx.load(path).graph
+    consts: dict[str, Any] = {i.name: numpy_helper.to_array(i) for i in g.initializer}
+    steps: list[Step] = []
     for n in g.node:
         if n.op_type == "Constant":
             consts[n.output[0]] = numpy_helper.to_array(n.attribute[0].t)
-    steps: list[tuple[str, Any]] = []
-    for n in g.node:
-        if n.op_type == "Constant":
-            continue
-        args = [consts.get(i) for i in n.input]
-        if n.op_type in ("Relu", "Tanh"):
-            steps.append((n.op_type, None))
-        elif n.op_type == "Gemm":
-            trans_b = next((a.i for a in n.attribute if a.name == "transB"), 0)
-            w = args[1]
-            if w is None:
-                raise ValueError(f"{path.name}: Gemm without constant weights is not an MLP step")
-            w = w.T if trans_b else w
-            steps.append(("MatMul", w))
-            if len(args) > 2 and args[2] is not None:
-                steps.append(("Add", args[2]))
-        elif n.op_type in ("MatMul", "Add", "Sub", "Mul"):
-            c = next((a for a in args if a is not None), None)
-            if c is None:
-                raise ValueError(f"{path.name}: {n.op_type} without a constant operand is not an MLP step")
-            steps.append((n.op_type, c))
+        elif n.op_type in _OPS:
+            steps.append(
+                (n.op_type, list(n.input), n.output[0], {a.name: helper.get_attribute_value(a) for a in n.attribute})
+            )
         else:
-            raise ValueError(f"{path.name}: op {n.op_type} is not part of an MLP chain")
-    return steps
+            raise ValueError(f"{path.name}: op {n.op_type} is not one an MLP policy uses ({', '.join(_OPS)})")
+    return steps, consts, g.input[0].name, g.output[0].name
 
 
-def _numpy_forward(steps: list[tuple[str, Any]]) -> Callable[[NDArray[np.float32]], NDArray[np.float32]]:
-    def f(x: NDArray[np.float32]) -> NDArray[np.float32]:
-        for op, c in steps:
+def _forward(
+    program: tuple[list[Step], dict[str, Any], str, str], lib: Any, convert: Callable[[Any], Any]
+) -> Callable[[Any], Any]:
+    """Compile the program for an array library (numpy or torch) into (op, inputs, output, operand) steps."""
+    steps, consts, x_name, y_name = program
+    values0 = {k: convert(v) for k, v in consts.items()}
+    plan: list[tuple[str, list[str], str, Any]] = []
+    for op, ins, out, attrs in steps:
+        if op == "Gemm":  # x @ W(^T) (+ b): fold the transpose once, here
+            w = values0[ins[1]].T if attrs.get("transB", 0) else values0[ins[1]]
+            plan.append(("MatMul", [ins[0]], out, w))
+            if len(ins) > 2 and ins[2]:
+                plan.append(("Add", [out, ins[2]], out, None))
+        elif op == "Slice":  # constant bounds on non-negative axes
+            bounds = [[int(v) for v in consts[i].ravel()] for i in ins[1:3]]
+            axes = [int(v) for v in consts[ins[3]].ravel()] if len(ins) > 3 and ins[3] else [0]
+            strides = [int(v) for v in consts[ins[4]].ravel()] if len(ins) > 4 and ins[4] else [1] * len(axes)
+            if min(axes) < 0:
+                raise ValueError("Slice on a negative axis is not supported by the numpy floor")
+            index: list[Any] = [slice(None)] * (max(axes) + 1)
+            for ax, lo, hi, st in zip(axes, *bounds, strides, strict=True):
+                index[ax] = slice(lo, hi, st)
+            plan.append(("Slice", [ins[0]], out, tuple(index)))
+        else:
+            plan.append((op, ins, out, None))
+
+    def f(x: Any) -> Any:
+        v = dict(values0)
+        v[x_name] = x
+        for op, ins, out, c in plan:
+            a = v[ins[0]]
             if op == "MatMul":
-                x = x @ c
-            elif op == "Add":
-                x = x + c
-            elif op == "Sub":
-                x = x - c
-            elif op == "Mul":
-                x = x * c
+                v[out] = a @ (c if c is not None else v[ins[1]])
+            elif op == "Slice":
+                v[out] = a[c]
             elif op == "Relu":
-                x = np.maximum(x, 0)
+                v[out] = lib.maximum(a, a * 0)
+            elif op == "Tanh":
+                v[out] = lib.tanh(a)
+            elif op == "Add":
+                v[out] = a + v[ins[1]]
+            elif op == "Sub":
+                v[out] = a - v[ins[1]]
             else:
-                x = np.tanh(x)
-        return x
+                v[out] = a * v[ins[1]]
+        return v[y_name]
 
     return f
+
+
+def _numpy_forward(
+    program: tuple[list[Step], dict[str, Any], str, str],
+) -> Callable[[NDArray[np.float32]], NDArray[np.float32]]:
+    return _forward(program, np, np.asarray)
 
 
 def _time_calls(fn: Callable[[], object], calls: int) -> list[float]:
@@ -185,11 +214,11 @@ def inference_bench(archive: Path, calls: int) -> dict[str, Any]:
     path = loaded.path / entry.entry.file
     x = obs[None, :]
     try:
-        steps = _mlp_weights(path)
+        program = _graph_program(path)
     except ValueError as exc:
         result["numpy"] = {"skipped": str(exc)}
         return result
-    f = _numpy_forward(steps)
+    f = _numpy_forward(program)
     result["numpy"] = summarise(_time_calls(lambda: f(x), calls))
     try:
         import torch
@@ -197,21 +226,12 @@ def inference_bench(archive: Path, calls: int) -> dict[str, Any]:
         result["torch_eager"] = {"skipped": "torch is not installed (the runtime image has none)"}
         return result
     torch.set_num_threads(1)
-    tsteps = [(op, None if c is None else torch.tensor(np.array(c, dtype=np.float32))) for op, c in steps]
+    tfwd = _forward(program, torch, lambda c: torch.tensor(np.array(c, dtype=np.float32)))
     tx = torch.as_tensor(x)
 
     def tf() -> None:
         with torch.inference_mode():
-            y = tx
-            for op, c in tsteps:
-                y = {
-                    "MatMul": lambda y, c: y @ c,
-                    "Add": lambda y, c: y + c,
-                    "Sub": lambda y, c: y - c,
-                    "Mul": lambda y, c: y * c,
-                    "Relu": lambda y, c: torch.relu(y),
-                    "Tanh": lambda y, c: torch.tanh(y),
-                }[op](y, c)
+            tfwd(tx)
 
     result["torch_eager"] = summarise(_time_calls(tf, calls // 4))
     return result

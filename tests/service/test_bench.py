@@ -10,8 +10,10 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
-from service.bench import _mlp_weights, _numpy_forward, format_table, summarise
+from service.bench import _graph_program, _numpy_forward, format_table, summarise
 from tests.service.conftest import make_archive
+
+DEFAULT_ARCHIVE = Path(__file__).resolve().parents[2] / "policy_store" / "default_archive"
 
 
 def test_numpy_forward_matches_onnxruntime(tmp_path: Path) -> None:
@@ -20,8 +22,17 @@ def test_numpy_forward_matches_onnxruntime(tmp_path: Path) -> None:
     sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     x = np.random.default_rng(3).uniform(-2, 2, size=(16, sess.get_inputs()[0].shape[1])).astype(np.float32)
     want = sess.run(None, {sess.get_inputs()[0].name: x})[0]
-    got = _numpy_forward(_mlp_weights(path))(x)
+    got = _numpy_forward(_graph_program(path))(x)
     np.testing.assert_allclose(got, want, atol=1e-5)
+
+
+def test_numpy_forward_runs_the_trained_actor_graph() -> None:
+    """The shipped actor is a DAG (a set-point branch on the weights plus a residual on the state)."""
+    path = sorted(DEFAULT_ARCHIVE.glob("*.onnx"))[0]
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    x = np.random.default_rng(4).uniform(0, 1, size=(8, sess.get_inputs()[0].shape[1])).astype(np.float32)
+    want = sess.run(None, {sess.get_inputs()[0].name: x})[0]
+    np.testing.assert_allclose(_numpy_forward(_graph_program(path))(x), want, atol=1e-5)
 
 
 def test_summarise_percentiles() -> None:
