@@ -57,9 +57,23 @@ class ApoMorlAgent:
         self.updates = 0
         self.rng = np.random.default_rng(cfg.seed + 1)
 
-    def act(self, obs: NDArray[np.float32], noise: float = 0.0) -> NDArray[np.float32]:
+    def act(
+        self, obs: NDArray[np.float32], noise: float = 0.0, sde: NDArray[np.float64] | None = None
+    ) -> NDArray[np.float32]:
+        """The actor's action plus white noise and, with `sde` (hidden x action), state-dependent noise.
+
+        State-dependent exploration (gSDE, Raffin et al. 2021): the noise is the unit
+        vector of the actor's last hidden features times a matrix drawn once per
+        episode, so it is consistent within an episode and differs between states
+        the actor tells apart (a person near or not, one phase or another). That is
+        the variation the critics need to learn where a state-dependent action pays.
+        """
         with torch.no_grad():
-            a = self.actor(torch.as_tensor(obs, dtype=torch.float32).unsqueeze(0))[0].numpy()
+            out, h = self.actor.act_and_features(torch.as_tensor(obs, dtype=torch.float32).unsqueeze(0))
+        a = out[0].numpy().astype(np.float64)
+        if sde is not None:
+            f = h[0].numpy().astype(np.float64)
+            a = a + (f / max(float(np.linalg.norm(f)), 1e-8)) @ sde
         if noise > 0:
             a = a + self.rng.normal(0.0, noise, size=a.shape)
         return np.clip(a, -1.0, 1.0).astype(np.float32)

@@ -352,11 +352,16 @@ class ApoMorlTrainer:
         noise = 0.0
         held: NDArray[np.float64] | float = 0.0
         white = 0.0
+        sde: NDArray[np.float64] | None = None
         if constant is None:
             noise = _noise(cfg, s.episode, self._expected_episodes())
-            # The noise splits into a part held for the episode and white noise per
-            # decision: the actions are set points whose effect shows over a cycle.
-            held = self.rng.normal(0.0, noise * np.sqrt(cfg.noise_held), layout.ACTION.size)
+            # The noise splits into a part drawn for the episode and white noise per
+            # decision: the actions are set points whose effect shows over a cycle. The
+            # per-episode part is a constant offset plus a state-dependent one (gSDE).
+            offset_var = noise**2 * cfg.noise_held * (1.0 - cfg.noise_sde)
+            sde_var = noise**2 * cfg.noise_held * cfg.noise_sde
+            held = self.rng.normal(0.0, np.sqrt(offset_var), layout.ACTION.size)
+            sde = self.rng.normal(0.0, np.sqrt(sde_var), (cfg.actor_hidden[-1], layout.ACTION.size))
             white = noise * np.sqrt(1.0 - cfg.noise_held)
         steps = NStep(agent.replay, cfg.n_step, cfg.gamma)
         info: dict[str, Any] = {}
@@ -365,7 +370,7 @@ class ApoMorlTrainer:
             if constant is not None:
                 action = constant
             else:
-                action = np.clip(agent.act(obs, white) + held, -1, 1).astype(np.float32)
+                action = np.clip(agent.act(obs, white, sde) + held, -1, 1).astype(np.float32)
             t0 = time.perf_counter()
             nxt, reward, terminated, truncated, info = self.env.step(action)
             t_env += time.perf_counter() - t0

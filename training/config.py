@@ -69,14 +69,18 @@ class ApoMorlConfig:
     """gradient steps per learner decision (0.25 s of the cell)."""
     n_step: int = 16
     """rewards summed per replayed transition before bootstrapping (16 decisions = 4 s, one pick cycle)."""
-    noise_start: float = 0.2
-    """Gaussian exploration noise (action units) at the start (the article's epsilon 0.2)."""
+    noise_start: float = 0.3
+    """Gaussian exploration noise (action units) at the start of RL (the article's epsilon is 0.2;
+    the RL stage starts from set points that are already good, and needs to try more)."""
     noise_end: float = 0.01
     """exploration noise at the end of the schedule."""
     noise_decay_fraction: float = 0.75
     """fraction of the run over which the noise decays linearly (150 of 200 episodes)."""
     noise_held: float = 0.75
-    """share of the noise variance drawn once per episode and held (0: white noise per decision)."""
+    """share of the noise variance drawn once per episode (0: white noise per decision only)."""
+    noise_sde: float = 0.5
+    """share of that per-episode variance that is state-dependent (gSDE on the actor's features);
+    the rest is a constant offset."""
     p_adaptive: float = 0.5
     """probability an episode uses the A2-adapted weights rather than a uniform draw."""
     a2: A2Rule = field(default_factory=A2Rule)

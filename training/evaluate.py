@@ -16,6 +16,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -56,13 +57,21 @@ def evaluation_preferences(n: int = 15) -> NDArray[np.float64]:
     return np.asarray(rows / rows.sum(axis=1, keepdims=True))
 
 
-def archive_grid(n_spread: int = 14) -> NDArray[np.float64]:
-    """APO-MORL's archive preferences: one objective first for each, equal weights, and a Riesz spread.
+def archive_grid() -> NDArray[np.float64]:
+    """APO-MORL's archive preferences (28): one objective first at 0.75 and at 0.5, equal weights,
+    and every pair of objectives first (0.4 each); every weight at least 0.05.
 
-    Not the evaluation's random draws: the spread fills the simplex between them.
+    Interior points only: a grid point with zero weight on five objectives keeps an
+    absurd policy (the slowest there is, for "safety only"), which the
+    nearest-weights rule then serves to preferences near that edge. Not the
+    evaluation's random draws: these fill the simplex between them.
     """
-    equal = np.full((1, N_OBJECTIVES), 1.0 / N_OBJECTIVES)
-    return np.concatenate([focus_preferences(), equal, preference_set(n_spread, seed=7)])
+    rows = [focus_preferences(0.75), focus_preferences(0.5), np.full((1, N_OBJECTIVES), 1.0 / N_OBJECTIVES)]
+    for i, j in itertools.combinations(range(N_OBJECTIVES), 2):
+        w = np.full(N_OBJECTIVES, 0.05)
+        w[i] = w[j] = 0.4
+        rows.append(w[None])
+    return np.concatenate(rows)
 
 
 @dataclass(frozen=True)

@@ -81,6 +81,12 @@ class Actor(nn.Module):
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         return torch.tanh(self.setpoint_logit(obs[..., W_SLICE]) + self.body(self.norm(obs)))
 
+    def act_and_features(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The action and the residual's last hidden layer (the features of state-dependent exploration)."""
+        h = self.body[:-1](self.norm(obs))
+        a = torch.tanh(self.setpoint_logit(obs[..., W_SLICE]) + self.body[-1](h))
+        return a, h
+
     def make_constant(self, action: NDArray[np.floating]) -> Actor:
         """Turn this actor into the constant policy `action` (weight-blind), in place."""
         with torch.no_grad():

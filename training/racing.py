@@ -10,7 +10,9 @@ numbers) and raced against the incumbent of each grid preference w:
 1. screen: `screen` episodes; a candidate whose utility w . score on them is
    below the incumbent's on the same seeds drops out;
 2. confirm: the rest of the `episodes` seeds; it replaces the incumbent if its
-   mean utility over all of them is higher;
+   utility over all of them is higher by a paired one-sided t-test at level
+   `alpha` (a mere higher mean let the luckiest of many RL snapshots in: one
+   stored a safety score of 0.945 that fresh seeds put at 0.899);
 3. a candidate with a collision in any of its episodes is refused outright.
 
 A stored mean therefore always comes from `episodes` (default 10) episodes on
@@ -99,12 +101,14 @@ def mean_ci(scores: Array) -> tuple[Array, Array]:
 class RacingArchive:
     """Per-grid-preference elites, raced on common selection seeds."""
 
-    def __init__(self, grid: Array, seeds: Sequence[int], episodes: int = 10, screen: int = 3) -> None:
+    def __init__(
+        self, grid: Array, seeds: Sequence[int], episodes: int = 10, screen: int = 3, alpha: float = 0.05
+    ) -> None:
         if not 1 <= screen <= episodes <= len(seeds):
             raise ValueError(f"need 1 <= screen ({screen}) <= episodes ({episodes}) <= len(seeds) ({len(seeds)})")
         self.grid = np.asarray(grid, dtype=np.float64)
         self.seeds = tuple(seeds[:episodes])
-        self.episodes, self.screen = episodes, screen
+        self.episodes, self.screen, self.alpha = episodes, screen, alpha
         self.elites: list[Elite | None] = [None] * len(self.grid)
         self._memo: dict[tuple[int, int | None], Measured] = {}
         self.episodes_run = 0
@@ -137,10 +141,22 @@ class RacingArchive:
             if m.collisions:
                 self.refused_collision += 1
                 return won
-            if inc is None or m.utility(w, self.episodes) > inc.measured.utility(w, self.episodes):
+            if inc is None or self._better(m, inc.measured, w):
                 self.elites[g] = Elite(cand, m)
                 won.append(g)
         return won
+
+    def _better(self, challenger: Measured, incumbent: Measured, w: Array) -> bool:
+        """Challenger's utility significantly above the incumbent's, paired by selection seed."""
+        n = self.episodes
+        d = (challenger.scores[:n] - incumbent.scores[:n]) @ w
+        if d.mean() <= 0.0:
+            return False
+        sd = float(d.std(ddof=1)) if n > 1 else 0.0
+        if sd == 0.0:
+            return True
+        t = float(d.mean()) / (sd / math.sqrt(n))
+        return t > float(stats.t.ppf(1.0 - self.alpha, n - 1))
 
     @property
     def filled(self) -> list[tuple[int, Elite]]:
