@@ -24,6 +24,7 @@ app.add_typer(sim_app, name="sim", help="Run, benchmark and render the simulated
 app.command("train")(training_cli.train)
 app.command("export")(training_cli.export)
 app.command("compare")(training_cli.compare)
+app.command("assess")(training_cli.assess)
 app.command("serve")(service_cli.serve)
 
 bench_app = typer.Typer(no_args_is_help=True, help="Benchmarks that print numbers.")

@@ -152,3 +152,35 @@ def compare(
     for algo, row in sorted(summary["algorithms"].items(), key=lambda kv: -kv[1]["hv_mean"]):
         console.print(f"{algo:10s} HV {row['hv_mean']:.4f} ± {row['hv_std']:.4f}  EUM {row['eum_mean']:.4f}")
     console.print(f"tables and plots in {out}/ (results.md, results.csv, *.png)")
+
+
+def assess(
+    archive: Annotated[Path, typer.Argument(help="An exported archive directory (manifest.json + ONNX files).")],
+    seeds: Annotated[int, typer.Option(min=2, max=100, help="Fresh seeds (70000 ..) per entry.")] = 30,
+    workers: Annotated[int, typer.Option(min=1, help="Worker processes.")] = 2,
+    out: Annotated[Path | None, typer.Option(help="Write the full result as JSON here.")] = None,
+    progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
+) -> None:
+    """An archive on fresh seeds as deployed: calibration, variance split, ceilings, collisions."""
+    from tqdm import tqdm
+
+    from training.assess import assess as run_assess
+    from training.assess import format_report, write
+    from training.seeds import CALIBRATION_SEEDS
+
+    if not (archive / "manifest.json").exists():
+        raise typer.BadParameter(f"{archive} has no manifest.json: export a run first", param_hint="ARCHIVE")
+    bar = tqdm(desc="assess", unit="policy", disable=not progress)
+
+    def tick(done: int, total: int) -> None:
+        bar.total = total
+        bar.update(done - bar.n)
+
+    result = run_assess(archive, CALIBRATION_SEEDS[:seeds], workers, tick)
+    bar.close()
+    console.print(format_report(result))
+    if out is not None:
+        write(result, out)
+        console.print(f"wrote {out}")
+    if any(result["collisions"].values()):
+        raise typer.Exit(1)

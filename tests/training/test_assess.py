@@ -1,0 +1,31 @@
+"""`apo-morl assess`: calibration counts the pairs inside the stored CI; the report runs on a real archive."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from sim_client.layout import OBJECTIVES
+from tests.service.conftest import make_archive
+from training.assess import SCRIPTED, assess, calibration_share, format_report
+
+
+def test_calibration_counts_fresh_means_inside_the_stored_interval() -> None:
+    stored = {"a": (np.full(6, 0.5), np.full(6, 0.1))}
+    fresh = {"a": np.array([[0.55, 0.5, 0.7, 0.5, 0.39, 0.6], [0.55, 0.5, 0.7, 0.5, 0.39, 0.6]])}
+    # inside: 0.55, 0.5, 0.5, 0.6 (edge counts); outside: 0.7, 0.39
+    assert calibration_share(stored, fresh) == (4, 6)
+
+
+def test_assess_runs_every_entry_and_the_scripted_set_point(tmp_path: Path) -> None:
+    archive = make_archive(tmp_path / "a", 2)
+    r = assess(archive, seeds=(70_000, 70_001), workers=1)
+    assert r["entries"] == 2
+    assert set(r["collisions"]) == {SCRIPTED, "p000", "p001"}
+    assert r["collisions"][SCRIPTED] == 0
+    assert 0 <= r["calibration"]["inside"] <= r["calibration"]["pairs"] == 2 * len(OBJECTIVES)
+    for name in OBJECTIVES:
+        s = r["variance_split"][name]
+        assert abs(s["policy"] + s["seed"] + s["residual"] - 1.0) < 1e-9 or s["total_ss"] == 0.0
+    assert "calibration:" in format_report(r)

@@ -1,0 +1,143 @@
+"""`apo-morl assess`: an exported archive on fresh seeds, as the service deploys it.
+
+Every entry runs, conditioned on its own weights, through the deployed decision
+timing and safety filter (`training.evaluate.run_episodes`) on seeds that no part
+of training or selection used (`CALIBRATION_SEEDS`), and so does the scripted
+set point. From those episodes:
+
+- calibration: the share of (entry x objective) pairs whose fresh mean falls
+  inside the 95 % CI stored in the manifest;
+- the two-way split of each objective's sum of squares into policy, seed and
+  residual parts over the scripted controller and the entries (docs/objectives.md);
+- the share of the scripted controller's episodes at an objective's ceiling;
+- collisions per entry (an entry must have none).
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from sim_client.layout import OBJECTIVES
+from training.seeds import CALIBRATION_SEEDS
+from training.variance import ceiling_share, two_way_split
+
+SCRIPTED = "scripted"
+
+
+def _episodes(archive: str, entry_id: str, seeds: Sequence[int]) -> dict[str, Any]:
+    """Scores (seeds, 6) and collisions of one entry (or the scripted set point) on `seeds`."""
+    from policy_store import PolicyStore
+    from sim_client.cell import Cell
+    from sim_client.config import CellConfig
+    from sim_client.layout import layouts_dict
+    from sim_client.scripted import scripted_action
+    from training.baselines.evolutionary import FixedAction
+    from training.evaluate import run_episodes
+
+    cell = Cell(CellConfig())
+    if entry_id == SCRIPTED:
+        policy: Any = FixedAction(scripted_action())
+        weights = np.full(len(OBJECTIVES), 1.0 / len(OBJECTIVES))
+    else:
+        store = PolicyStore(layouts_dict(), expected_config_hash=CellConfig().config_hash())
+        entry = next(e for e in store.load(archive).entries if e.id == entry_id)
+        policy, weights = entry, entry.weights
+    eps = run_episodes(policy, weights, seeds, cell)
+    return {
+        "scores": [s.tolist() for s, _ in eps],
+        "collisions": [int(k["collisions"]) for _, k in eps],
+    }
+
+
+def calibration_share(
+    stored: dict[str, tuple[NDArray[np.float64], NDArray[np.float64]]], fresh: dict[str, NDArray[np.float64]]
+) -> tuple[int, int]:
+    """(pairs inside, pairs) of entry x objective: fresh mean within stored mean +- stored CI half-width."""
+    inside = total = 0
+    for key, (mean, ci) in stored.items():
+        m = fresh[key].mean(axis=0)
+        inside += int(np.sum(np.abs(m - mean) <= ci))
+        total += m.size
+    return inside, total
+
+
+def assess(
+    archive: Path,
+    seeds: Sequence[int] = CALIBRATION_SEEDS[:30],
+    workers: int = 2,
+    progress: Callable[[int, int], None] | None = None,
+) -> dict[str, Any]:
+    """Run every entry and the scripted set point on `seeds`; calibration, variance split, collisions."""
+    from policy_store import PolicyStore
+    from sim_client.config import CellConfig
+    from sim_client.layout import layouts_dict
+
+    store = PolicyStore(layouts_dict(), expected_config_hash=CellConfig().config_hash())
+    loaded = store.load(archive)
+    ids = [SCRIPTED, *(e.id for e in loaded.entries)]
+    runs: dict[str, dict[str, Any]] = {}
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        futures = {pool.submit(_episodes, str(archive), i, list(seeds)): i for i in ids}
+        for n, fut in enumerate(futures, 1):
+            runs[futures[fut]] = fut.result()
+            if progress is not None:
+                progress(n, len(ids))
+    fresh = {i: np.asarray(r["scores"], dtype=np.float64) for i, r in runs.items()}
+    stored = {e.id: (np.asarray(e.entry.objectives.mean), np.asarray(e.entry.objectives.ci95)) for e in loaded.entries}
+    inside, pairs = calibration_share(stored, fresh)
+    per_objective_inside = {
+        name: float(np.mean([abs(fresh[k].mean(axis=0)[j] - m[j]) <= c[j] for k, (m, c) in stored.items()]))
+        for j, name in enumerate(OBJECTIVES)
+    }
+    table = np.stack([fresh[i] for i in ids])  # (policies, seeds, 6)
+    split = {name: two_way_split(table[:, :, j])._asdict() for j, name in enumerate(OBJECTIVES)}
+    ceiling = {name: ceiling_share(fresh[SCRIPTED][:, j]) for j, name in enumerate(OBJECTIVES)}
+    return {
+        "archive": str(archive),
+        "seeds": [int(s) for s in seeds],
+        "entries": len(loaded.entries),
+        "calibration": {
+            "inside": inside,
+            "pairs": pairs,
+            "share": inside / pairs if pairs else None,
+            "per_objective": per_objective_inside,
+        },
+        "variance_split": split,
+        "scripted_at_ceiling": ceiling,
+        "collisions": {i: int(sum(r["collisions"])) for i, r in runs.items()},
+        "fresh_mean": {i: fresh[i].mean(axis=0).tolist() for i in ids},
+        "stored_mean": {k: m.tolist() for k, (m, _) in stored.items()},
+    }
+
+
+def format_report(r: dict[str, Any]) -> str:
+    """The assessment as a short text table."""
+    cal = r["calibration"]
+    lines = [
+        f"{r['archive']}: {r['entries']} entries, {len(r['seeds'])} fresh seeds ({r['seeds'][0]}..{r['seeds'][-1]})",
+        f"calibration: {cal['inside']}/{cal['pairs']} entry x objective pairs inside the stored 95 % CI "
+        f"({100 * cal['share']:.1f} %)",
+        "",
+        f"{'objective':<12} {'policy':>7} {'seed':>7} {'resid.':>7} {'CI ok':>7} {'scripted at ceiling':>20}",
+    ]
+    for name in OBJECTIVES:
+        s = r["variance_split"][name]
+        lines.append(
+            f"{name:<12} {100 * s['policy']:6.1f}% {100 * s['seed']:6.1f}% {100 * s['residual']:6.1f}% "
+            f"{100 * cal['per_objective'][name]:6.1f}% {100 * r['scripted_at_ceiling'][name]:19.1f}%"
+        )
+    hit = {k: v for k, v in r["collisions"].items() if v}
+    lines += ["", f"collisions: {sum(hit.values())} ({', '.join(hit) if hit else 'none'})"]
+    return "\n".join(lines)
+
+
+def write(r: dict[str, Any], out: Path) -> None:
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(r, indent=2))
