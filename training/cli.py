@@ -121,6 +121,25 @@ def export(
     )
 
 
+def parse_overrides(items: list[str]) -> dict[str, str]:
+    """KEY=VALUE pairs, checked against the APO-MORL config's fields."""
+    from dataclasses import fields
+
+    from training.config import ApoMorlConfig
+
+    known = {f.name for f in fields(ApoMorlConfig)}
+    out: dict[str, str] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or key.strip() not in known:
+            raise typer.BadParameter(
+                f"{item!r}: expected KEY=VALUE with KEY one of the fields in training/config.py",
+                param_hint="--apo-set",
+            )
+        out[key.strip()] = value.strip()
+    return out
+
+
 def compare(
     algos: Annotated[str, typer.Option(help="Comma-separated algorithms, or 'all'.")] = "all",
     seeds: Annotated[int, typer.Option(min=1, help="Seeds 0 .. K-1 for every algorithm.")] = 5,
@@ -134,6 +153,10 @@ def compare(
         bool,
         typer.Option(help="First recompute the metrics of finished runs from their stored fronts (no retraining)."),
     ] = False,
+    apo_set: Annotated[
+        list[str] | None,
+        typer.Option(help="KEY=VALUE: set an APO-MORL config field for this comparison (training/config.py)."),
+    ] = None,
 ) -> None:
     """Every algorithm x seed on one budget: raw JSON, Markdown/CSV tables and PNG plots."""
     _need_train_extra()
@@ -147,8 +170,11 @@ def compare(
         raise typer.BadParameter(
             f"unknown algorithms {unknown}; choose from {', '.join(ALGO_NAMES)}", param_hint="--algos"
         )
+    overrides = parse_overrides(apo_set or [])
     command = "apo-morl " + " ".join(shlex.quote(a) for a in sys.argv[1:])
-    summary = run_compare(names, list(range(seeds)), budget, out, workers, ray_address, ray, command, progress, rescore)
+    summary = run_compare(
+        names, list(range(seeds)), budget, out, workers, ray_address, ray, command, progress, rescore, overrides
+    )
     for algo, row in sorted(summary["algorithms"].items(), key=lambda kv: -kv[1]["hv_mean"]):
         console.print(f"{algo:10s} HV {row['hv_mean']:.4f} ± {row['hv_std']:.4f}  EUM {row['eum_mean']:.4f}")
     console.print(f"tables and plots in {out}/ (results.md, results.csv, *.png)")

@@ -33,9 +33,9 @@ BASELINE = "scripted"
 ALPHA = 0.05
 
 
-def _task(algorithm: str, seed: int, budget: str, out_dir: str) -> str:
+def _task(algorithm: str, seed: int, budget: str, out_dir: str, overrides: dict[str, Any] | None = None) -> str:
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    run_one(algorithm, seed, budget, Path(out_dir))
+    run_one(algorithm, seed, budget, Path(out_dir), overrides=overrides)
     return f"{algorithm}/{seed}"
 
 
@@ -52,8 +52,9 @@ def run_all(
     ray_address: str | None = None,
     use_ray: bool = False,
     progress: bool = True,
+    overrides: dict[str, Any] | None = None,
 ) -> None:
-    """Run every missing (algorithm, seed) pair."""
+    """Run every missing (algorithm, seed) pair; `overrides` set APO-MORL config fields."""
     todo = [(a, s) for s in seeds for a in algorithms if not raw_path(out_dir, a, s).exists()]
     if not todo:
         return
@@ -68,7 +69,7 @@ def run_all(
         ray.init(address=ray_address, ignore_reinit_error=True, include_dashboard=False, log_to_driver=False)
         remote = ray.remote(num_cpus=1)(_task)
         for phase in (False, True):
-            pending = [remote.remote(a, s, budget, str(out_dir)) for a, s in todo if (a in DEPENDS) == phase]
+            pending = [remote.remote(a, s, budget, str(out_dir), overrides) for a, s in todo if (a in DEPENDS) == phase]
             while pending:
                 done, pending = ray.wait(pending, num_returns=1)
                 for ref in done:
@@ -80,7 +81,7 @@ def run_all(
         with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
             for phase in (False, True):
                 batch = [(a, s) for a, s in todo if (a in DEPENDS) == phase]
-                futures = [pool.submit(_task, a, s, budget, str(out_dir)) for a, s in batch]
+                futures = [pool.submit(_task, a, s, budget, str(out_dir), overrides) for a, s in batch]
                 for fut in as_completed(futures):
                     bar.set_postfix_str(fut.result())
                     bar.update(1)
@@ -360,6 +361,7 @@ def write_tables(summary: dict[str, Any], out_dir: Path, header: dict[str, Any])
             + " | ".join(f"{r['objectives_mean'][o]:.3f} ± {r['objectives_std'][o]:.3f}" for o in OBJECTIVES)
             + " |"
         )
+    md += _versus_scripted_section(rows, order)
     if all("utility_equal" in rows[a] for a in order):
         eqw = ", ".join(f"{x:.2f}" for x in rows[order[0]]["equal_preference"])
         md += [
@@ -451,6 +453,7 @@ def compare(
     command: str = "",
     progress: bool = True,
     rescore_existing: bool = False,
+    overrides: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -461,7 +464,7 @@ def compare(
         existing = [p for a in algorithms for s in seeds if (p := raw_path(out_dir, a, s)).exists()]
         for path in tqdm(existing, desc="rescore", unit="run", disable=not progress):
             rescore(path)
-    run_all(algorithms, seeds, budget, out_dir, workers, ray_address, use_ray, progress)
+    run_all(algorithms, seeds, budget, out_dir, workers, ray_address, use_ray, progress, overrides)
     results = [r for r in load_results(out_dir) if r["algorithm"] in algorithms and r["seed"] in seeds]
     summary = summarise(results)
     header = {
@@ -471,6 +474,7 @@ def compare(
         "machine": f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}",
         "generated": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
         "wall_s": time.perf_counter() - t0,
+        "overrides": dict(overrides or {}),
     }
     summary["header"] = header
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
@@ -479,3 +483,52 @@ def compare(
 
     write_plots(results, out_dir)
     return summary
+
+
+def _versus_scripted_section(rows: dict[str, dict[str, Any]], order: list[str]) -> list[str]:
+    """Wins / ties / losses against the scripted controller per preference, utility, collisions, selection cost."""
+    have = [a for a in order if "utility_mean" in rows[a]]
+    if not have:
+        return []
+    md = [
+        "",
+        "## Against the scripted controller, per preference (paired by test seed)",
+        "",
+        "Utility w·score of the policy each algorithm deploys at each of the 15 preferences, averaged over its "
+        "training seeds for each test seed; a two-sided paired t-test over the test seeds (α = 0.05) against the "
+        "scripted controller gives a win, a tie or a loss. Collisions count every evaluation episode of every "
+        "deployed policy. Selection ticks are what choosing the deployed policies cost, beside the training budget.",
+        "",
+        "| algorithm | runs | wins / ties / losses | mean utility | collisions / episodes | selection ticks | "
+        "calibration (test mean inside stored 95 % CI) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for a in sorted(have, key=lambda a: -rows[a]["utility_mean"]):
+        r = rows[a]
+        v = r.get("vs_scripted")
+        wtl = f"{v['win']} / {v['tie']} / {v['loss']}" if v else "(baseline)"
+        cal = r.get("calibration")
+        cal_s = f"{cal['inside']}/{cal['pairs']} ({100 * cal['share']:.0f} %)" if cal else "-"
+        md.append(
+            f"| {a} | {r['runs']} | {wtl} | {r['utility_mean']:.4f} | {r['collisions']} / "
+            f"{r['evaluation_episodes']} | {r['selection_ticks_mean']:.0f} | {cal_s} |"
+        )
+    detail = [a for a in have if rows[a].get("vs_scripted")]
+    if detail:
+        md += [
+            "",
+            "Per preference (0-5: one objective first, 6: equal weights, 7-14: random), the utility difference "
+            "to the scripted controller and its p-value:",
+            "",
+            "| preference | " + " | ".join(detail) + " |",
+            "|---|" + "---|" * len(detail),
+        ]
+        n = len(rows[detail[0]]["vs_scripted"]["per_preference"])
+        for p in range(n):
+            cells = []
+            for a in detail:
+                q = rows[a]["vs_scripted"]["per_preference"][p]
+                mark = {"win": " **win**", "loss": " **loss**", "tie": ""}[q["verdict"]]
+                cells.append(f"{q['diff']:+.4f} ({q['p']:.3f}){mark}")
+            md.append(f"| {p} | " + " | ".join(cells) + " |")
+    return md

@@ -42,6 +42,8 @@ class TrainRequest:
     progress: bool = False
     cell_config: CellConfig = field(default_factory=CellConfig)
     episodes: int | None = None  # APO-MORL only: an episode cap instead of a tick budget
+    #: APO-MORL only: config fields set for this run (experiments such as more updates per decision).
+    overrides: dict[str, Any] = field(default_factory=dict)
 
 
 @dataclass

@@ -61,6 +61,7 @@ def run_one(
     protocol: EvalProtocol | None = None,
     progress: bool = False,
     episodes: int | None = None,
+    overrides: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Train and evaluate one (algorithm, seed); returns and writes the raw result."""
     if algorithm not in ALGORITHMS:
@@ -70,7 +71,7 @@ def run_one(
     run_dir = Path(out_dir) / "runs" / algorithm / f"seed{seed}"
     run_dir.mkdir(parents=True, exist_ok=True)
     cell_config = cell_config_for(budget)
-    req = TrainRequest(algorithm, seed, ticks, run_dir, progress, cell_config, episodes)
+    req = TrainRequest(algorithm, seed, ticks, run_dir, progress, cell_config, episodes, dict(overrides or {}))
     t0 = time.perf_counter()
     trained = ALGORITHMS[algorithm](req)
     train_wall = time.perf_counter() - t0
@@ -83,6 +84,7 @@ def run_one(
         "seed": seed,
         "budget": budget,
         "budget_ticks": ticks,
+        "overrides": dict(overrides or {}),
         "ticks_used": trained.ticks,
         "selection_ticks": trained.selection_ticks,
         "train_wall_s": train_wall,

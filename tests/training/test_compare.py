@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -43,6 +44,10 @@ def test_compare_local_pool(tmp_path: Path) -> None:
     md = (tmp_path / "results.md").read_text()
     assert "| apo-morl | 2 |" in md and "Mann-Whitney" in md and "Cohen's d" in md
     assert "apo-morl serves" in md and "with snapshot 0" in md
+    # Wins, ties and losses against the scripted controller cover the 3 smoke preferences.
+    m = re.search(r"\| apo-morl \| 2 \| (\d+) / (\d+) / (\d+) \|", md)
+    assert m is not None and sum(int(x) for x in m.groups()) == 3, md
+    assert "| scripted | 2 | (baseline) |" in md
     rows = list(csv.DictReader((tmp_path / "results.csv").open()))
     assert {r["algorithm"] for r in rows} == {"apo-morl", "scripted", "nsga2"}
     for png in ("hv_boxplot.png", "convergence.png", "front_projections.png", "parallel_coordinates.png"):

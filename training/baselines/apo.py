@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Callable
+from dataclasses import fields
 from typing import Any
 
 import numpy as np
@@ -30,6 +31,18 @@ def config_for(req: TrainRequest) -> ApoMorlConfig:
         # Smoke budgets: exercise every code path in seconds.
         cfg.archive_episodes, cfg.archive_screen, cfg.archive_every = 2, 1, 1
         cfg.setpoint_initial, cfg.setpoint_batch, cfg.distill_steps, cfg.critic_warmup = 2, 2, 50, 20
+    return apply_overrides(cfg, req.overrides)
+
+
+def apply_overrides(cfg: ApoMorlConfig, overrides: dict[str, Any]) -> ApoMorlConfig:
+    """Set config fields by name, each converted to the field's type; an unknown name is refused."""
+    for key, value in overrides.items():
+        if key not in {f.name for f in fields(cfg)}:
+            raise ValueError(f"unknown APO-MORL config field {key!r} (see training/config.py)")
+        current = getattr(cfg, key)
+        if isinstance(current, bool) or not isinstance(current, int | float | str):
+            raise ValueError(f"config field {key!r} is not a number or a string; it cannot be overridden")
+        setattr(cfg, key, type(current)(value))
     return cfg
 
 

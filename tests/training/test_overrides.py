@@ -1,0 +1,27 @@
+"""APO-MORL config overrides for experiments: typed, and refused when unknown."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import typer
+
+from training.baselines.apo import config_for
+from training.cli import parse_overrides
+from training.interface import TrainRequest
+
+
+def test_an_override_sets_the_field_with_its_type(tmp_path: Path) -> None:
+    req = TrainRequest("apo-morl", 0, 60_000, tmp_path, overrides={"updates_per_decision": "4", "prior_coef": "0.2"})
+    cfg = config_for(req)
+    assert cfg.updates_per_decision == 4 and isinstance(cfg.updates_per_decision, int)
+    assert cfg.prior_coef == 0.2
+
+
+def test_an_unknown_field_is_refused_by_name(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="'updates_per_tick'"):
+        config_for(TrainRequest("apo-morl", 0, 60_000, tmp_path, overrides={"updates_per_tick": "4"}))
+    with pytest.raises(typer.BadParameter, match="KEY=VALUE"):
+        parse_overrides(["updates_per_decision4"])
+    assert parse_overrides(["updates_per_decision = 4"]) == {"updates_per_decision": "4"}
