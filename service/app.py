@@ -10,6 +10,7 @@ from pathlib import Path
 
 from fastapi import FastAPI, Request, Response
 from fastapi.routing import APIRoute
+from fastapi_offline import FastAPIOffline
 
 from policy_store import PolicyStore
 from service.api.routes import api, health
@@ -29,26 +30,52 @@ log = logging.getLogger(__name__)
 DEFAULT_ARCHIVE = Path(__file__).resolve().parent.parent / "policy_store" / "default_archive"
 
 
+#: Where the Swagger UI and ReDoc assets are served.
+DOCS_ASSETS = "/docs-assets"
+DOCS_PAGES = ("/docs", "/redoc")
+#: The API pages load nothing from another host: the box has no internet, and ReDoc's bundle
+#: would fetch its sidebar logo from a CDN (it hides the image when that fails). Inline script
+#: and styles: FastAPI's page starts Swagger UI inline; both bundles inject styles; ReDoc's
+#: search runs in a blob: worker.
+DOCS_CSP = (
+    "default-src 'self'; script-src 'self' 'unsafe-inline'; style-src 'self' 'unsafe-inline'; "
+    "img-src 'self' data:; worker-src 'self' blob:; connect-src 'self'; frame-ancestors 'self'"
+)
+
+
 def archive_path(settings: Settings) -> Path:
     return settings.archive if settings.archive is not None else DEFAULT_ARCHIVE
 
 
-def create_app(settings: Settings) -> FastAPI:
-    """The service app; everything stateful starts in its lifespan, on the server's event loop."""
+def new_store(settings: Settings) -> PolicyStore:
+    """An empty store that accepts archives for this service's cell."""
+    return PolicyStore(
+        layouts_dict(), expected_config_hash=CellConfig().config_hash(), history=5, mode=settings.selection_mode
+    )
+
+
+def create_app(settings: Settings, store: PolicyStore | None = None) -> FastAPI:
+    """The service app; everything stateful starts in its lifespan, on the server's event loop.
+
+    `store` may come with its archive already loaded (the CLI loads it first, to report a bad
+    archive before anything starts); otherwise the lifespan loads `archive_path(settings)`.
+    """
     settings.check_secrets()
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         cell_config = CellConfig()
-        store = PolicyStore(
-            layouts_dict(), expected_config_hash=cell_config.config_hash(), history=5, mode=settings.selection_mode
-        )
         path = archive_path(settings)
-        archive = store.load(path)  # a bad archive at start-up is fatal: there is nothing to fall back to
+        if store is not None:
+            archive = store.active
+            policies = store
+        else:
+            policies = new_store(settings)
+            archive = policies.load(path)  # a bad archive at start-up is fatal: there is nothing to fall back to
         log.info("archive %s: %d entries from %s", archive.archive_id, len(archive.entries), path)
         audit = AuditLog(settings.data_dir / "audit.db")
         metrics = Metrics()
-        runtime = Runtime(settings, store, audit, metrics, Cell(cell_config))
+        runtime = Runtime(settings, policies, audit, metrics, Cell(cell_config))
         opcua = OpcUaServer(runtime, settings)
         app.state.runtime = runtime
         app.state.api_keys = settings.api_keys()
@@ -78,15 +105,26 @@ def create_app(settings: Settings) -> FastAPI:
             audit.close()
             log.info("service stopped cleanly")
 
-    app = FastAPI(
+    # /docs and /redoc with Swagger UI and ReDoc served from fastapi-offline's package data, not a
+    # CDN: an edge box has no internet. No validator badge either (Swagger UI would call out for it).
+    app = FastAPIOffline(
         title="APO-MORL edge service",
         version="1.0",
         summary="Priorities and production context in, a Pareto-optimal policy driving the UR5 cell out.",
         lifespan=lifespan,
+        static_url=DOCS_ASSETS,
+        swagger_ui_parameters={"validatorUrl": None},
     )
     app.include_router(health)
     app.include_router(api)
     app.include_router(ui)  # the operator page; its lifespan runs the cell renderer inside the app's
+
+    @app.middleware("http")
+    async def docs_csp(request: Request, call_next: Callable[[Request], Awaitable[Response]]) -> Response:
+        response = await call_next(request)
+        if request.url.path in DOCS_PAGES:
+            response.headers["Content-Security-Policy"] = DOCS_CSP
+        return response
 
     @app.middleware("http")
     async def http_latency(request: Request, call_next: Callable[[Request], Awaitable[Response]]) -> Response:

@@ -7,48 +7,43 @@ import logging
 import signal
 import sys
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
+
+if TYPE_CHECKING:
+    import uvicorn
 
 
 def serve(
     archive: Annotated[Path | None, typer.Option(help="archive directory (default: the embedded one)")] = None,
-    http_port: Annotated[int | None, typer.Option(help="REST port [default: 8000, APO_HTTP_PORT]")] = None,
-    opcua_port: Annotated[int | None, typer.Option(help="OPC UA port [default: 4840, APO_OPCUA_PORT]")] = None,
-    data_dir: Annotated[Path | None, typer.Option(help="certificates and audit log [APO_DATA_DIR]")] = None,
-    dev: Annotated[bool, typer.Option("--dev", help="development keys, OPC UA None endpoint, anonymous reads")] = False,
+    http_port: Annotated[int | None, typer.Option(help="REST port (default 8000; APO_HTTP_PORT)")] = None,
+    opcua_port: Annotated[int | None, typer.Option(help="OPC UA port (default 4840; APO_OPCUA_PORT)")] = None,
+    data_dir: Annotated[Path | None, typer.Option(help="certificates, audit log (./data; APO_DATA_DIR)")] = None,
+    env_file: Annotated[
+        Path | None, typer.Option(help="APO_* settings file, e.g. a copy of deploy/apo-morl.env.example")
+    ] = None,
+    dev: Annotated[
+        bool,
+        typer.Option(
+            "--dev",
+            help="development mode: the keys dev-viewer/-operator/-admin and, on OPC UA, the None "
+            "endpoint where anonymous clients read and write as operator. Never on a cell network.",
+        ),
+    ] = False,
+    debug: Annotated[bool, typer.Option("--debug", envvar="APO_DEBUG", help="tracebacks for start-up errors")] = False,
 ) -> None:
     """Serve the archive: REST on --http-port, OPC UA on --opcua-port, the cell at 20 Hz."""
-    import uvicorn
-    from pydantic import ValidationError
+    from service.startup import StartupError
 
-    from service.app import create_app
-    from service.settings import Settings
-
-    given: dict[str, Any] = {"archive": archive, "http_port": http_port, "opcua_port": opcua_port, "data_dir": data_dir}
-    overrides = {k: v for k, v in given.items() if v is not None}
-    if dev:
-        overrides["dev"] = True
     try:
-        settings = Settings(**overrides)
-        app = create_app(settings)
-    except (ValidationError, ValueError) as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2) from exc
-    logging.basicConfig(level=settings.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    # asyncua logs every session and subscription at INFO; keep it to warnings.
-    logging.getLogger("asyncua").setLevel(logging.WARNING)
-    config = uvicorn.Config(
-        app,
-        host=settings.http_host,
-        port=settings.http_port,
-        log_level="info",
-        access_log=False,
-        lifespan="on",
-        timeout_graceful_shutdown=5,
-    )
-    server = uvicorn.Server(config)
+        server = _prepare(archive, http_port, opcua_port, data_dir, env_file, dev)
+    except StartupError as exc:
+        if debug:
+            raise
+        for line in exc.lines():
+            typer.echo(line, err=True)
+        raise typer.Exit(exc.code) from None
     # The tick runs on a worker thread while the loop waits; a 1 ms GIL switch
     # interval (default 5 ms) lets the waking loop thread take the GIL sooner.
     sys.setswitchinterval(0.001)
@@ -57,9 +52,56 @@ def serve(
     signal.signal(signal.SIGTERM, lambda *_: None)
     asyncio.run(server.serve())
     if not server.started:
-        # The lifespan failed (a missing or refused archive, a port in use): uvicorn
-        # logged why. Exit 3 is uvicorn's own code for a failed start-up.
+        # The lifespan failed after the checks passed (uvicorn logged why).
+        # Exit 3 is uvicorn's own code for a failed start-up.
         raise typer.Exit(3)
+
+
+def _prepare(
+    archive: Path | None,
+    http_port: int | None,
+    opcua_port: int | None,
+    data_dir: Path | None,
+    env_file: Path | None,
+    dev: bool,
+) -> uvicorn.Server:
+    """Settings, secrets, data directory, ports and archive, cheapest first; a uvicorn server ready to run.
+
+    Each check raises a StartupError that says what to fix, before anything has started.
+    """
+    import uvicorn
+
+    from policy_store import ArchiveError
+    from service import startup
+    from service.app import archive_path, create_app, new_store
+
+    given: dict[str, Any] = {"archive": archive, "http_port": http_port, "opcua_port": opcua_port, "data_dir": data_dir}
+    overrides = {k: v for k, v in given.items() if v is not None}
+    if dev:
+        overrides["dev"] = True
+    settings = startup.load_settings(overrides, env_file)
+    startup.check_secrets(settings)
+    startup.check_data_dir(settings.data_dir, overrides)
+    startup.check_ports(settings)
+    logging.basicConfig(level=settings.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    # asyncua logs every session and subscription at INFO; keep it to warnings.
+    logging.getLogger("asyncua").setLevel(logging.WARNING)
+    store = new_store(settings)
+    path = archive_path(settings)
+    try:
+        store.load(path)  # a bad archive at start-up is fatal: there is nothing to fall back to
+    except ArchiveError as exc:
+        raise startup.archive_error(path, exc, overrides) from exc
+    config = uvicorn.Config(
+        create_app(settings, store),
+        host=settings.http_host,
+        port=settings.http_port,
+        log_level="info",
+        access_log=False,
+        lifespan="on",
+        timeout_graceful_shutdown=5,
+    )
+    return uvicorn.Server(config)
 
 
 def latency(

@@ -186,6 +186,10 @@ CONTEXT_FIELDS: dict[str, tuple[str, ua.VariantType, Any]] = {
 }
 
 
+#: The longest session timeout granted, ms: asyncua clients' default request.
+SESSION_TIMEOUT_MS = 3_600_000
+
+
 class OpcUaServer:
     """Builds, secures and feeds the OPC UA server of one runtime."""
 
@@ -215,6 +219,10 @@ class OpcUaServer:
         # asyncua annotates SimpleRoleRuleset but accepts any PermissionRuleset.
         s.set_security_policy(policies, permission_ruleset=self.rules)  # type: ignore[arg-type]
         s.set_identity_tokens(tokens)
+        # asyncua's clients (uaread, uawrite, Client) ask for a 1 h session timeout and warn on
+        # every connect when granted less (asyncua's server default: 10 min). Grant what they ask:
+        # a vanished client's session then lingers for at most an hour.
+        s.iserver.max_session_timeout_ms = SESSION_TIMEOUT_MS
         await self._certificates()
         self.ns = await s.register_namespace(NAMESPACE_URI)
         await self._build()

@@ -113,8 +113,8 @@ class TickSnapshot:
     entry: str = ""
     entry_weights: list[float] = field(default_factory=list)
     predicted: list[float] = field(default_factory=list)
-    kpis: dict[str, float | None] = field(default_factory=dict)
-    totals: dict[str, float] = field(default_factory=dict)
+    kpis: dict[str, int | float | None] = field(default_factory=dict)
+    totals: dict[str, int | float] = field(default_factory=dict)
     loop: dict[str, float] = field(default_factory=dict)
 
 
@@ -199,14 +199,15 @@ class Runtime:
         self.samples: deque[tuple[int, float, float, float, bool]] = deque(maxlen=SAMPLES)
         self.switch_samples: deque[tuple[int, str, float]] = deque(maxlen=5000)
         self.counts = {"ticks": 0, "late": 0, "missed": 0, "fallbacks": 0, "switches": 0, "rejected": 0}
-        self.totals = {
-            "placed_ok": 0.0,
-            "misrouted": 0.0,
-            "dropped": 0.0,
-            "missed": 0.0,
-            "collisions": 0.0,
+        # Counts are ints (JSON 95, not 95.0); energy is the one float.
+        self.totals: dict[str, int | float] = {
+            "placed_ok": 0,
+            "misrouted": 0,
+            "dropped": 0,
+            "missed": 0,
+            "collisions": 0,
             "energy_j": 0.0,
-            "episodes": 0.0,
+            "episodes": 0,
         }
         self._held_fallback: str | None = None
         self.last_switch: dict[str, Any] | None = None
@@ -456,15 +457,15 @@ class Runtime:
         summary_n = k.placed_ok
         minutes = max(k.t, 1e-9) / 60.0
         cycles = k.cycles
-        kpis: dict[str, float | None] = {
+        kpis: dict[str, int | float | None] = {
             "throughput_ppm": summary_n / minutes if k.t > 0 else 0.0,
             "cycle_time_s": float(np.mean(cycles)) if cycles else None,
             "energy_per_placement_j": k.energy / summary_n if summary_n else None,
             "placement_error_mm": float(np.mean(k.pos_errors_mm)) if k.pos_errors_mm else None,
             "wear_per_placement": k.wear_index / summary_n if summary_n else None,
             "min_separation_m": None if math.isinf(k.min_separation) else k.min_separation,
-            "placed_ok": float(summary_n),
-            "collisions": float(k.collisions),
+            "placed_ok": int(summary_n),
+            "collisions": int(k.collisions),
             "success_rate": summary_n / max(1, k.resolved),
         }
         entry = selection.entry
@@ -566,12 +567,12 @@ class Runtime:
         self._tasks.add(task)
         task.add_done_callback(self._tasks.discard)
 
-    def loop_stats(self) -> dict[str, float]:
+    def loop_stats(self) -> dict[str, int | float]:
         def pct(values: deque[float], q: float) -> float:
             return float(np.percentile(values, q)) * 1000.0 if values else 0.0
 
         return {
-            **{k: float(v) for k, v in self.counts.items()},
+            **self.counts,
             "compute_p50_ms": pct(self._compute, 50),
             "compute_p99_ms": pct(self._compute, 99),
             "lateness_p50_ms": pct(self._lateness, 50),

@@ -135,7 +135,7 @@ async def loop_samples(rt: RuntimeDep, _: Viewer, since_tick: Annotated[int, Que
         inference_s=[s[3] for s in ticks],
         decided=[s[4] for s in ticks],
         switches=[SwitchSample(tick=t, interface=i, latency_s=v) for t, i, v in rt.switch_samples if t > since_tick],
-        counts={k: float(v) for k, v in rt.counts.items()},
+        counts=dict(rt.counts),
     )
 
 
@@ -148,6 +148,7 @@ async def get_priorities(rt: RuntimeDep, _: Viewer) -> Priorities:
 @api.put(
     "/priorities",
     response_model=SwitchResult,
+    response_model_exclude_none=True,
     name="put_priorities",
     tags=["priorities"],
     responses={422: {"description": "invalid weights"}},
@@ -160,7 +161,9 @@ async def put_priorities(body: PrioritiesIn, rt: RuntimeDep, actor: Operator) ->
         raise input_error(exc, "weights") from exc
 
 
-@api.post("/context", response_model=SwitchResult, name="post_context", tags=["priorities"])
+@api.post(
+    "/context", response_model=SwitchResult, response_model_exclude_none=True, name="post_context", tags=["priorities"]
+)
 async def post_context(body: ProductionContext, rt: RuntimeDep, actor: Operator) -> SwitchResult:
     received = time.monotonic()
     return SwitchResult(**await rt.set_context(body, actor, received))
@@ -195,6 +198,7 @@ async def get_policy(entry_id: str, rt: RuntimeDep, _: Viewer) -> EntryOut:
 @api.post(
     "/policies/{entry_id}/pin",
     response_model=SwitchResult,
+    response_model_exclude_none=True,
     name="pin_policy",
     tags=["policies"],
     responses={404: {"description": "no such entry"}},
@@ -207,7 +211,13 @@ async def pin_policy(entry_id: str, rt: RuntimeDep, actor: Operator) -> SwitchRe
         raise HTTPException(status.HTTP_404_NOT_FOUND, str(exc)) from exc
 
 
-@api.delete("/policies/pin", response_model=SwitchResult, name="unpin_policy", tags=["policies"])
+@api.delete(
+    "/policies/pin",
+    response_model=SwitchResult,
+    response_model_exclude_none=True,
+    name="unpin_policy",
+    tags=["policies"],
+)
 async def unpin_policy(rt: RuntimeDep, actor: Operator) -> SwitchResult:
     return SwitchResult(**await rt.unpin(actor, time.monotonic()))
 
@@ -220,6 +230,7 @@ async def get_archive(rt: RuntimeDep, _: Viewer) -> ArchiveInfo:
 @api.post(
     "/archive",
     response_model=SwitchResult,
+    response_model_exclude_none=True,
     name="upload_archive",
     tags=["archive"],
     responses={
@@ -256,6 +267,7 @@ async def upload_archive(
 @api.post(
     "/archive/rollback",
     response_model=SwitchResult,
+    response_model_exclude_none=True,
     name="rollback_archive",
     tags=["archive"],
     responses={409: {"description": "nothing to roll back to"}},

@@ -74,9 +74,9 @@ class Status(BaseModel):
     context: ProductionContext
     pinned: str | None
     archive: ArchiveInfo
-    loop: dict[str, float]
-    kpis: dict[str, float | None]
-    totals: dict[str, float]
+    loop: dict[str, int | float] = Field(description="counters (ticks, missed, ...) and timings in ms")
+    kpis: dict[str, int | float | None]
+    totals: dict[str, int | float] = Field(description="part counts and episodes since start-up, energy in J")
     safety: dict[str, Any]
     last_switch: dict[str, Any] | None
 
@@ -116,4 +116,4 @@ class LoopSamples(BaseModel):
     inference_s: list[float] = Field(description="policy inference of each tick, 0 on a tick that held its action")
     decided: list[bool] = Field(description="whether the policy ran on each tick (every decision_ticks)")
     switches: list[SwitchSample]
-    counts: dict[str, float]
+    counts: dict[str, int]

@@ -53,7 +53,7 @@ def test_required_keys() -> None:
 
 
 def test_env_example_lists_the_secrets() -> None:
-    text = (DEPLOY / "systemd" / "apo-morl.env.example").read_text()
+    text = (DEPLOY / "apo-morl.env.example").read_text()
     parser = configparser.ConfigParser(interpolation=None)
     parser.optionxform = str  # type: ignore[assignment,method-assign]  # keep the keys' case
     parser.read_string("[env]\n" + text)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import json
+import re
 import tarfile
 import time
 from pathlib import Path
@@ -56,6 +57,25 @@ def test_health_status_and_metrics(service: Service) -> None:
     # Histogram buckets reach down to 10 us.
     assert 'apo_inference_seconds_bucket{le="1e-05"}' in text
     assert "apo_http_request_seconds_count" in text
+
+
+def test_counters_are_integers_and_empty_fields_are_left_out(service: Service) -> None:
+    service.wait_ticks(5)
+    with service.client("viewer") as c:
+        raw = c.get("/api/v1/status").text
+    st = json.loads(raw)
+    for key in ("ticks", "late", "missed", "fallbacks", "switches", "rejected"):
+        assert type(st["loop"][key]) is int, (key, st["loop"][key])
+    assert re.search(r'"ticks":\d+[,}]', raw)  # 95, not 95.0
+    for key in ("placed_ok", "misrouted", "dropped", "missed", "collisions", "episodes"):
+        assert type(st["totals"][key]) is int, (key, st["totals"][key])
+    assert type(st["kpis"]["placed_ok"]) is int
+    with service.client("operator") as c:
+        put = c.put("/api/v1/priorities", json={"weights": [1, 1, 1, 1, 1, 1]}).json()
+        ctx = c.post("/api/v1/context", json={}).json()
+    # Only the archive operations fill in archive and entries; elsewhere they are left out, not null.
+    for body in (put, ctx):
+        assert set(body) == {"requested", "entry", "mode", "switch_pending"}, body
 
 
 def test_priorities_switch_the_active_entry(service: Service) -> None:
