@@ -34,7 +34,7 @@ from policy_store.errors import (
     UnknownEntryError,
     UnsupportedSchemaError,
 )
-from policy_store.loader import load_archive, validate_archive
+from policy_store.loader import load_archive
 from policy_store.manifest import (
     SCHEMA_VERSION,
     ActionLayoutSpec,
@@ -94,6 +94,5 @@ __all__ = [
     "load_archive",
     "read_manifest",
     "sha256_file",
-    "validate_archive",
     "write_manifest",
 ]

@@ -246,19 +246,11 @@ def load_archive(
     )
 
 
-def validate_archive(
-    path: str | Path, expected_layouts: LayoutsLike, expected_config_hash: str | None = None
-) -> Manifest:
-    """Run every check of `load_archive` and return the manifest (for the trainer's export step)."""
-    return load_archive(path, expected_layouts, expected_config_hash).manifest
-
-
 __all__ = [
     "BOUND_TOLERANCE",
     "LayoutsLike",
     "coerce_layouts",
     "load_archive",
     "reference_observation",
-    "validate_archive",
     "weight_field_index",
 ]

@@ -92,11 +92,6 @@ def tool_down_pose(pos: NDArray[np.float64], yaw: float) -> Mat:
 Branch = tuple[int, int, int]
 
 
-def inverse_all(tcp_pose: Mat) -> list[NDArray[np.float64]]:
-    """Every closed-form IK solution (up to 8) for a TCP pose, angles in (-pi, pi]."""
-    return [q for _, q in inverse_branches(tcp_pose)]
-
-
 def inverse_branches(tcp_pose: Mat, only: Branch | None = None) -> list[tuple[Branch, NDArray[np.float64]]]:
     """IK solutions with their branch (shoulder, wrist, elbow) indices, each 0 or 1.
 
