@@ -1,16 +1,18 @@
 # The APO-MORL edge service: runtime dependencies only (no torch, no [train]/[peers] extras).
 #
-#   docker build -t apo-morl:0.1.0 .
+#   docker build -t apo-morl:0.1.0 .                    # any docker: the legacy builder or BuildKit
 #   buildah build --format docker --layers -t apo-morl:0.1.0 .
+#
+# Plain Dockerfile syntax, no `RUN --mount`: it builds with Docker 20.10's default builder, with
+# BuildKit/buildx, with buildah/podman and with docker-compose 1.29 alike.
 #
 # Build args:
 #   BASE_IMAGE     a Python 3.11 image on Debian (default python:3.11-slim). Anything with
-#                  python3 + venv, apt and useradd works, e.g. a debootstrapped bookworm.
-# Build secret (optional):
-#   extra_ca       a PEM bundle pip should trust in addition to the base image's CAs, for
-#                  TLS-inspecting proxies:  --secret id=extra_ca,src=/path/to/ca.pem
-#                  (docker with BuildKit and buildah >= 1.24 both take this flag). It is only
-#                  mounted while pip runs and never lands in a layer.
+#                  python3 + venv, apt and useradd works, e.g. a debootstrapped bookworm
+#                  imported with `docker import` (docs/deploy.md, offline).
+# Extra CA certificates (optional), for TLS-inspecting proxies: put PEM files (*.pem, *.crt)
+# in deploy/ca/ before building. pip in the builder stage trusts them besides the base
+# image's CAs; they never reach the runtime image (only /opt/venv is copied over).
 # See docs/deploy.md.
 
 ARG BASE_IMAGE=python:3.11-slim
@@ -19,19 +21,21 @@ ARG BASE_IMAGE=python:3.11-slim
 FROM ${BASE_IMAGE} AS builder
 
 ENV PIP_DISABLE_PIP_VERSION_CHECK=1 \
-    PIP_DEFAULT_TIMEOUT=120
+    PIP_DEFAULT_TIMEOUT=120 \
+    PIP_NO_CACHE_DIR=1
 
 # binutils: `strip` for the wheels' shared libraries below (the builder only; not in the image).
-# pip-ca: writes a bundle = system CAs + the optional extra_ca secret and prints its path.
+# /tmp/ca.pem: the base image's CAs plus any in deploy/ca/; pip trusts that bundle (PIP_CERT).
+COPY deploy/ca/ /tmp/extra-ca/
 RUN apt-get update \
  && DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends binutils \
  && rm -rf /var/lib/apt/lists/* \
- && printf '%s\n' '#!/bin/sh' 'set -e' \
-      'sys=/etc/ssl/certs/ca-certificates.crt' \
-      '[ -s "$sys" ] || sys=$(/opt/venv/bin/python -c "from pip._vendor import certifi; print(certifi.where())")' \
-      'if [ -s /run/secrets/extra_ca ]; then cat "$sys" /run/secrets/extra_ca > /tmp/ca.pem; echo /tmp/ca.pem; else echo "$sys"; fi' \
-      > /usr/local/bin/pip-ca && chmod 0755 /usr/local/bin/pip-ca \
- && python3 -m venv /opt/venv
+ && python3 -m venv /opt/venv \
+ && sys=/etc/ssl/certs/ca-certificates.crt \
+ && { [ -s "$sys" ] || sys=$(/opt/venv/bin/python -c "from pip._vendor import certifi; print(certifi.where())"); } \
+ && cat "$sys" > /tmp/ca.pem \
+ && for f in /tmp/extra-ca/*.pem /tmp/extra-ca/*.crt; do [ ! -s "$f" ] || { cat "$f"; echo; } >> /tmp/ca.pem; done
+ENV PIP_CERT=/tmp/ca.pem
 
 # Dependencies first, from pyproject.toml and the pins alone, so this layer survives source edits.
 # deploy/constraints-runtime.txt pins every runtime dependency (and theirs) to the versions of the
@@ -40,15 +44,13 @@ RUN apt-get update \
 # Wheels only: nothing is compiled in the image. No .pyc yet (see the runtime stage).
 COPY pyproject.toml /src/pyproject.toml
 COPY deploy/constraints-runtime.txt /src/deploy/constraints-runtime.txt
-RUN --mount=type=secret,id=extra_ca \
-    --mount=type=cache,target=/root/.cache/pip \
-    python3 -c 'import tomllib; print("\n".join(tomllib.load(open("/src/pyproject.toml", "rb"))["project"]["dependencies"]))' \
+RUN python3 -c 'import tomllib; print("\n".join(tomllib.load(open("/src/pyproject.toml", "rb"))["project"]["dependencies"]))' \
       > /tmp/requirements.txt \
- && PIP_CERT=$(pip-ca) /opt/venv/bin/pip install --no-compile --only-binary=:all: \
+ && /opt/venv/bin/pip install --no-compile --only-binary=:all: \
       -c /src/deploy/constraints-runtime.txt -r /tmp/requirements.txt
 
 # The project itself (non-editable, no extras); its package data brings the embedded
-# default archive (policy_store/default_archive) and the service's static files.
+# default archive (policy_store/default_archive) and the operator page (service/ui).
 # Then drop what a running service never needs (docs/deploy.md has what each saves):
 # - pip, setuptools; MuJoCo's interactive viewers: mujoco-studio (+ its web build) and glfw,
 #   `mujoco.viewer` with its _simulate module (the service renders offscreen with EGL only);
@@ -62,9 +64,7 @@ RUN --mount=type=secret,id=extra_ca \
 #   leaves numpy's OpenBLAS and libgfortran unloadable ("ELF load command address/offset not
 #   page-aligned"). Every library must still load (dlopen) afterwards, or the build fails.
 COPY . /src
-RUN --mount=type=secret,id=extra_ca \
-    --mount=type=cache,target=/root/.cache/pip \
-    PIP_CERT=$(pip-ca) /opt/venv/bin/pip install --no-compile --no-deps --only-binary=:all: /src \
+RUN /opt/venv/bin/pip install --no-compile --no-deps --only-binary=:all: /src \
  && /opt/venv/bin/pip check \
  && ! /opt/venv/bin/python -c 'import torch' 2>/dev/null \
  && /opt/venv/bin/pip uninstall -y -q mujoco-studio mujoco-studio-wasm glfw pip setuptools \

@@ -1,11 +1,15 @@
 # One cell on one edge box: the service, Prometheus (alerts) and Grafana (dashboard).
 #
 #   cd deploy && cp env.example .env && $EDITOR .env    # real keys and passwords
-#   docker compose up -d --build        # or: podman compose up -d --build
+#   docker compose up -d --build        # Compose v2; Debian's docker-compose 1.29: docker-compose up -d --build
+#
+# Valid for docker-compose 1.29 and Compose v2 alike (so no top-level `name:`, which 1.29
+# refuses; the project name comes from COMPOSE_PROJECT_NAME in .env). The build takes
+# BASE_IMAGE from .env or the shell (offline: a local base, docs/deploy.md) and trusts the
+# CA certificates in deploy/ca/ (a TLS-inspecting proxy).
 #
 # REST http://BOX:8000, OPC UA opc.tcp://BOX:4840/apo-morl/, Grafana http://BOX:3000,
 # Prometheus http://BOX:9090. See docs/deploy.md.
-name: apo-morl
 
 services:
   apo-morl:
@@ -13,6 +17,8 @@ services:
     build:
       context: ..
       dockerfile: Dockerfile
+      args:
+        BASE_IMAGE: ${BASE_IMAGE:-python:3.11-slim}
     restart: unless-stopped
     # The OPC UA server certificate names this host; a fixed hostname keeps it valid
     # across container re-creation (otherwise a new certificate on every upgrade).

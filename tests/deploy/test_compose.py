@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import os
 import re
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -76,3 +78,45 @@ def test_grafana_mounts_provisioning_and_dashboards(compose: dict[str, Any]) -> 
     assert list(dashboards.glob("*.json"))
     assert graf["environment"]["GF_SECURITY_ADMIN_PASSWORD"].startswith("${GRAFANA_ADMIN_PASSWORD:?")
     assert "3000:3000" in graf["ports"] and "grafana-data" in compose["volumes"]
+
+
+def test_build_takes_base_image_and_the_ca_folder(compose: dict[str, Any]) -> None:
+    build = compose["services"]["apo-morl"]["build"]
+    assert build["args"]["BASE_IMAGE"] == "${BASE_IMAGE:-python:3.11-slim}"
+    # The CA certificates come from deploy/ca/ in the build context (no build secret: 1.29 has none).
+    assert (DEPLOY / build["context"] / "deploy" / "ca" / "README.md").is_file()
+    assert "name" not in compose, "docker-compose 1.29 refuses a top-level name"
+    assert re.search(r"^COMPOSE_PROJECT_NAME=apo-morl$", (DEPLOY / "env.example").read_text(), re.M)
+
+
+COMPOSE_CLIS = {"docker-compose 1.x": ["docker-compose"], "compose v2": ["docker", "compose"]}
+
+
+def _compose_cli(kind: str) -> list[str] | None:
+    import shutil
+    import subprocess
+
+    cmd = COMPOSE_CLIS[kind]
+    if shutil.which(cmd[0]) is None:
+        return None
+    r = subprocess.run([*cmd, "version"], capture_output=True, text=True, timeout=60, check=False)
+    return cmd if r.returncode == 0 else None
+
+
+@pytest.mark.parametrize("kind", list(COMPOSE_CLIS))
+def test_compose_cli_validates_the_file(kind: str, tmp_path: Path) -> None:
+    """`config` with the real CLI and a filled-in env file: the schema, the interpolation, BASE_IMAGE."""
+    import subprocess
+
+    cmd = _compose_cli(kind)
+    if cmd is None:
+        pytest.skip(f"{kind} is not installed")
+    env_file = tmp_path / "test.env"
+    env_file.write_text((DEPLOY / "env.example").read_text().replace("CHANGE_ME", "not-a-placeholder"))
+    run = [*cmd, "--env-file", str(env_file), "-f", str(COMPOSE), "config"]
+    env = {"PATH": os.environ["PATH"], "HOME": str(tmp_path), "BASE_IMAGE": "localhost/base:offline"}
+    r = subprocess.run(run, capture_output=True, text=True, timeout=120, check=False, env=env, cwd=DEPLOY)
+    assert r.returncode == 0, r.stderr
+    out = yaml.safe_load(r.stdout)
+    assert out["services"]["apo-morl"]["build"]["args"]["BASE_IMAGE"] == "localhost/base:offline"
+    assert out["services"]["apo-morl"]["environment"]["APO_API_KEY_VIEWER"] == "not-a-placeholder"

@@ -44,11 +44,24 @@ def test_runtime_dependencies_only() -> None:
     assert any("import torch" in i and "! " in i for i in INSTRUCTIONS), "the build does not check for torch"
 
 
-def test_extra_ca_is_a_build_secret_on_every_pip_step() -> None:
-    for ins in INSTRUCTIONS:
-        if "pip install" in ins:
-            assert "--mount=type=secret,id=extra_ca" in ins and "PIP_CERT=$(pip-ca)" in ins, ins
-    assert "EXTRA_CA" not in DOCKERFILE.replace("extra_ca", "")  # no build arg: the CA never lands in a layer
+def test_plain_dockerfile_syntax() -> None:
+    """No BuildKit-only syntax: Docker 20.10's default builder and docker-compose 1.29 must build it."""
+    assert not [i for i in INSTRUCTIONS if "--mount=" in i or i.startswith(("# syntax", "RUN <<"))]
+    assert not DOCKERFILE.lstrip().startswith("# syntax")
+
+
+def test_extra_ca_from_deploy_ca_for_every_pip_step_and_only_in_the_builder() -> None:
+    builder, runtime = _stages()
+    copy = builder.index("COPY deploy/ca/ /tmp/extra-ca/")
+    cert = builder.index("ENV PIP_CERT=/tmp/ca.pem")
+    pips = [i for i, ins in enumerate(builder) if "pip install" in ins]
+    assert copy < cert < min(pips), "pip must trust the extra CAs from its first install"
+    assert "/tmp/extra-ca/*.pem" in builder[cert - 1] and "/tmp/extra-ca/*.crt" in builder[cert - 1]
+    assert not [i for i in runtime if "extra-ca" in i or "ca.pem" in i or "PIP_CERT" in i]
+    assert "COPY --from=builder /opt/venv /opt/venv" in runtime  # only the venv crosses over
+    # The folder exists in a clone, so COPY finds it; what users put in it is never committed.
+    ignored = (REPO / "deploy" / "ca" / ".gitignore").read_text().split()
+    assert {"*.pem", "*.crt"} <= set(ignored) and (REPO / "deploy" / "ca" / "README.md").is_file()
 
 
 def test_runtime_stage() -> None:
@@ -80,6 +93,7 @@ def test_dockerignore_keeps_the_context_small() -> None:
         "pyproject.toml",
         "README.md",
         "deploy/constraints-runtime.txt",
+        "deploy/ca",
         "apo_morl",
         "sim_client",
         "policy_store",
