@@ -7,7 +7,7 @@ BIN := $(VENV)/bin
 # The CPU build of PyTorch; any other spec pulls a multi-GB CUDA build.
 TORCH_SPEC ?= torch==2.13.0
 
-.PHONY: run test lint typecheck pytest clean-venv default-archive
+.PHONY: run test lint typecheck pytest clean-venv default-archive check-latest
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -45,5 +45,22 @@ default-archive: $(VENV)/.full
 	$(BIN)/apo-morl train --algo apo-morl --seed 0 --out runs/default
 	$(BIN)/apo-morl export runs/default --out policy_store/default_archive
 
+# The newest releases pyproject.toml's ranges allow, without the constraints file, in a fresh
+# venv: does the next constraints bump work? Runs the fast tests (no slow, container or browser
+# ones). torch stays $(TORCH_SPEC), the CPU build (any other pulls CUDA); no [peers].
+# When to run it and how to bump the pins: docs/deploy.md#dependencies-ranges-and-pins.
+LATEST_VENV ?= .venv-latest
+FAST_TESTS ?= -m "not slow and not container and not browser"
+
+check-latest:
+	rm -rf $(LATEST_VENV)
+	$(PY) -m venv $(LATEST_VENV)
+	$(LATEST_VENV)/bin/pip install --quiet --upgrade pip
+	$(LATEST_VENV)/bin/pip install --quiet "$(TORCH_SPEC)"
+	$(LATEST_VENV)/bin/pip install --quiet --upgrade --upgrade-strategy eager -e '.[train,dev]'
+	$(LATEST_VENV)/bin/pip freeze --exclude-editable > $(LATEST_VENV)/freeze.txt
+	$(LATEST_VENV)/bin/python -c "import mujoco; print('check-latest: mujoco', mujoco.__version__)"
+	$(LATEST_VENV)/bin/pytest -q $(FAST_TESTS) -p no:cacheprovider
+
 clean-venv:
-	rm -rf $(VENV)
+	rm -rf $(VENV) $(LATEST_VENV)
