@@ -34,4 +34,7 @@ app.add_typer(bench_app, name="bench")
 
 def main() -> None:
     """Console entry point."""
+    from sim_client.mjlog import route_warnings_to_logging
+
+    route_warnings_to_logging()  # no MUJOCO_LOG.TXT in the user's working directory
     app()
