@@ -1,12 +1,18 @@
 """Build and run the service image with whatever container tooling this machine has.
 
-* docker, when an engine answers `docker info`: `docker build` (BuildKit) on the
-  Dockerfile's default base (python:3.11-slim), `docker run --network host`.
+* docker, when an engine answers `docker info` and it has a base image to build on:
+  the Dockerfile's default (python:3.11-slim) present or pullable, or else a Debian
+  bookworm minbase made with debootstrap (bookworm ships Python 3.11) and loaded with
+  `docker import`, as docs/deploy.md does offline. The Dockerfile needs no BuildKit:
+  with buildx the build uses BuildKit, without it (Docker 20.10, or a 28.x client
+  without the plugin) the classic builder (DOCKER_BUILDKIT=0). `docker run --network host`.
 * otherwise buildah with chroot isolation (no daemon, cgroups or user namespaces
-  needed), overlay storage where the kernel mounts it for us, else vfs. No registry
-  is reachable, so the base image is a Debian bookworm minbase made with debootstrap
-  (bookworm ships Python 3.11), imported with `buildah from scratch` + `buildah add`.
+  needed), overlay storage where the kernel mounts it for us, else vfs, on the same
+  debootstrapped base, imported with `buildah from scratch` + `buildah add`.
   Containers run with `buildah from` + `buildah run --network host`.
+
+The host's CA bundle (it trusts a TLS-inspecting proxy, if there is one) goes into
+deploy/ca/ for the build, where the Dockerfile picks it up, and is removed afterwards.
 
 Environment: APO_CONTAINER_BASE_IMAGE (use this base instead), APO_CONTAINER_CACHE
 (debootstrap tarball and buildah's stores with their layer cache; default
@@ -26,7 +32,7 @@ import subprocess
 import tempfile
 import time
 import uuid
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
@@ -37,6 +43,9 @@ IMAGE = os.environ.get("APO_CONTAINER_IMAGE", "localhost/apo-morl:test")
 #: Bump when the debootstrap recipe below changes, so caches are rebuilt.
 BASE_REV = 1
 LOCAL_BASE = f"localhost/apo-morl-base:bookworm-r{BASE_REV}"
+#: The Dockerfile's default BASE_IMAGE.
+DEFAULT_BASE = "python:3.11-slim"
+CA_DIR = REPO / "deploy" / "ca"
 DEBIAN_MIRROR = os.environ.get("APO_DEBIAN_MIRROR", "http://deb.debian.org/debian")
 BASE_PACKAGES = ("python3", "python3-venv", "ca-certificates")
 # Debian's slim images keep no docs, man pages or translations; neither does ours (also in later layers).
@@ -98,6 +107,8 @@ class Engine:
 
     kind: str
     storage_driver: str = "vfs"
+    #: docker only: whether `docker build` may use BuildKit (the buildx plugin is there).
+    buildkit: bool = False
 
     def cmd(self, *args: str | os.PathLike[str]) -> list[str]:
         if self.kind == "docker":
@@ -116,23 +127,45 @@ class Engine:
 
     def describe(self) -> str:
         if self.kind == "docker":
-            return "docker (engine), docker run --network host"
+            builder = "BuildKit (buildx)" if self.buildkit else "classic builder (DOCKER_BUILDKIT=0)"
+            return f"docker (engine, {builder}), docker run --network host"
         return f"buildah ({self.storage_driver} storage, chroot isolation), buildah run --network host"
 
 
 def _env(engine: Engine) -> dict[str, str]:
     env = dict(os.environ)
     if engine.kind == "docker":
-        env["DOCKER_BUILDKIT"] = "1"  # build secrets need BuildKit
+        # Current clients build with buildx and fail without the plugin unless told to use the
+        # classic builder; Docker 20.10 uses the classic one by default. The Dockerfile suits both.
+        env["DOCKER_BUILDKIT"] = "1" if engine.buildkit else "0"
     return env
 
 
+def _ok(cmd: Sequence[str], timeout: float) -> bool:
+    try:
+        return subprocess.run(list(cmd), capture_output=True, timeout=timeout, check=False).returncode == 0
+    except (subprocess.TimeoutExpired, OSError):
+        return False
+
+
+def _can_debootstrap() -> bool:
+    return _base_tarball_path().is_file() or (shutil.which("debootstrap") is not None and os.geteuid() == 0)
+
+
+def _docker_base_available(docker: Engine) -> bool:
+    """A base to build on: the override or the default present or pullable, or a debootstrap to import."""
+    wanted = os.environ.get("APO_CONTAINER_BASE_IMAGE") or DEFAULT_BASE
+    if image_exists(docker, wanted) or _ok(["docker", "pull", "--quiet", wanted], timeout=90):
+        return True
+    return not os.environ.get("APO_CONTAINER_BASE_IMAGE") and _can_debootstrap()
+
+
 def find_engine() -> Engine | None:
-    """docker if its engine answers, else buildah if installed, else None."""
-    if shutil.which("docker"):
-        with contextlib.suppress(subprocess.TimeoutExpired):
-            if subprocess.run(["docker", "info"], capture_output=True, timeout=20, check=False).returncode == 0:
-                return Engine("docker")
+    """docker if its engine answers and has a base image, else buildah if installed, else None."""
+    if shutil.which("docker") and _ok(["docker", "info"], timeout=20):
+        docker = Engine("docker", buildkit=_ok(["docker", "buildx", "version"], timeout=20))
+        if _docker_base_available(docker):
+            return docker
     if shutil.which("buildah"):
         return Engine("buildah", _pick_storage_driver())
     return None
@@ -162,20 +195,27 @@ def trim_store(engine: Engine, max_gb: float | None = None) -> bool:
 
 
 def base_image(engine: Engine, log: IO[str] | None = None) -> str:
-    """The BASE_IMAGE build argument: an override, the Dockerfile default (docker), or a local bookworm."""
+    """The BASE_IMAGE build argument: an override, the Dockerfile default (docker, where it can
+    be had), or a local debootstrapped bookworm."""
     override = os.environ.get("APO_CONTAINER_BASE_IMAGE")
     if override:
         return override
-    if engine.kind == "docker":
-        return "python:3.11-slim"
+    if engine.kind == "docker" and (
+        image_exists(engine, DEFAULT_BASE) or _ok(["docker", "pull", "--quiet", DEFAULT_BASE], timeout=300)
+    ):
+        return DEFAULT_BASE
     if not image_exists(engine, LOCAL_BASE):
         _import_base(engine, _base_tarball(log))
     return LOCAL_BASE
 
 
+def _base_tarball_path() -> Path:
+    return CACHE / f"bookworm-minbase-python3-r{BASE_REV}.tar.gz"
+
+
 def _base_tarball(log: IO[str] | None) -> Path:
     """A bookworm minbase rootfs with python3 + venv, cached as a tarball (about 60 s to make)."""
-    tarball = CACHE / f"bookworm-minbase-python3-r{BASE_REV}.tar.gz"
+    tarball = _base_tarball_path()
     if tarball.is_file():
         return tarball
     if not shutil.which("debootstrap"):
@@ -186,7 +226,11 @@ def _base_tarball(log: IO[str] | None) -> Path:
     with tempfile.TemporaryDirectory(dir=CACHE, prefix="rootfs-") as tmp:
         root = Path(tmp) / "rootfs"
         cmd = ["debootstrap", "--variant=minbase", f"--include={','.join(BASE_PACKAGES)}", "bookworm", str(root)]
-        _logged([*cmd, DEBIAN_MIRROR], log, timeout=1800)
+        try:
+            _logged([*cmd, DEBIAN_MIRROR], log, timeout=1800)
+        except EngineError:
+            _unmount_below(root)  # a debootstrap killed mid-way leaves the rootfs's /proc mounted
+            raise
         (root / "etc/dpkg/dpkg.cfg.d/excludes").write_text(DPKG_EXCLUDES)
         security = DEBIAN_MIRROR.rstrip("/").removesuffix("/debian") + "/debian-security"
         (root / "etc/apt/sources.list").write_text(
@@ -217,7 +261,25 @@ def _base_tarball(log: IO[str] | None) -> Path:
     return tarball
 
 
+def _unmount_below(root: Path) -> None:
+    """Unmount whatever is still mounted under `root`, deepest first, so the rootfs can be deleted."""
+    mounts = [line.split()[1] for line in Path("/proc/mounts").read_text().splitlines()]
+    for mount in sorted((m for m in mounts if m.startswith(f"{root}/")), key=len, reverse=True):
+        subprocess.run(["umount", "--lazy", mount], capture_output=True, timeout=60, check=False)
+
+
 def _import_base(engine: Engine, tarball: Path) -> None:
+    if engine.kind == "docker":
+        # What docs/deploy.md tells offline docker users to do.
+        engine.run(
+            "import",
+            "--change", "ENV PATH=/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin",
+            "--change", "ENV LANG=C.UTF-8",
+            "--change", 'CMD ["python3"]',
+            tarball, LOCAL_BASE,
+            timeout=600,
+        )  # fmt: skip
+        return
     ctr = engine.run("from", "scratch").stdout.strip()
     try:
         engine.run("add", ctr, tarball, "/", timeout=600)
@@ -257,21 +319,32 @@ def _logged(cmd: Sequence[str], log: IO[str] | None, timeout: float, env: dict[s
 
 
 def build_command(engine: Engine, base: str, tag: str = IMAGE) -> list[str]:
-    """The exact build command: BASE_IMAGE build argument, the host CA bundle as the `extra_ca` secret."""
+    """The exact build command, with the BASE_IMAGE build argument."""
     args: list[str] = ["build", "-f", str(REPO / "Dockerfile"), "-t", tag, "--build-arg", f"BASE_IMAGE={base}"]
-    ca = host_ca_bundle()
-    if ca is not None:
-        args += ["--secret", f"id=extra_ca,src={ca}"]
     if engine.kind == "buildah":
         # docker format keeps HEALTHCHECK (OCI has no field for it); --layers caches every step.
         args += ["--isolation", "chroot", "--network", "host", "--format", "docker", "--layers"]
     return engine.cmd(*args, str(REPO))
 
 
+@contextlib.contextmanager
+def _host_ca_in_context() -> Iterator[None]:
+    """The host's CA bundle in deploy/ca/ (git-ignored) for one build, as a user behind a proxy would put it."""
+    ca = host_ca_bundle()
+    target = CA_DIR / f"host-ca-{uuid.uuid4().hex[:8]}.pem"
+    if ca is not None:
+        shutil.copyfile(ca, target)
+    try:
+        yield
+    finally:
+        target.unlink(missing_ok=True)
+
+
 def build(engine: Engine, base: str, tag: str = IMAGE, log: IO[str] | None = None, timeout: float = 3000) -> float:
     """Build the image; returns the seconds it took."""
     t0 = time.monotonic()
-    _logged(build_command(engine, base, tag), log, timeout=timeout, env=_env(engine))
+    with _host_ca_in_context():
+        _logged(build_command(engine, base, tag), log, timeout=timeout, env=_env(engine))
     return time.monotonic() - t0
 
 
