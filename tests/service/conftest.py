@@ -23,7 +23,8 @@ from sim_client.layout import layouts_dict
 
 KEYS = {"viewer": "test-viewer-key-1", "operator": "test-operator-key-2", "admin": "test-admin-key-3"}
 PASSWORDS = {"viewer": "viewer-pw-1", "operator": "operator-pw-2", "admin": "admin-pw-3"}
-START_TIMEOUT = 90.0
+#: Seconds for a service to become ready; raise it on a machine that is busy with other work.
+START_TIMEOUT = float(os.environ.get("APO_TEST_START_TIMEOUT", "90"))
 
 
 def free_port() -> int:
