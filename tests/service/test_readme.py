@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.service.conftest import Service, make_archive, start_service
+from tests.service.conftest import START_TIMEOUT, Service, make_archive, start_service
 
 REPO = Path(__file__).resolve().parents[2]
 README = REPO / "README.md"
@@ -48,7 +48,7 @@ def new_shell(script: str, svc: Service) -> subprocess.CompletedProcess[str]:
         ["bash", "-euo", "pipefail", "-c", script],
         capture_output=True,
         text=True,
-        timeout=120,
+        timeout=max(120.0, START_TIMEOUT),
         env=env,
         cwd=REPO,
         check=False,
@@ -76,7 +76,9 @@ def test_opcua_shell_example_runs_as_written(svc: Service) -> None:
 def test_python_example_runs_as_written(svc: Service) -> None:
     (block,) = code_blocks(section("Change priorities over OPC UA"), "python")
     code = block.replace("localhost:4840", f"127.0.0.1:{svc.opcua_port}")
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=False)
+    r = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=max(120.0, START_TIMEOUT), check=False
+    )
     assert r.returncode == 0, r.stderr
     assert r.stdout.startswith("now running ")
     assert "session timeout" not in r.stderr.lower(), r.stderr

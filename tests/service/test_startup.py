@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.service.conftest import KEYS, PASSWORDS, free_port, make_archive
+from tests.service.conftest import KEYS, PASSWORDS, START_TIMEOUT, free_port, make_archive
 
 REPO = Path(__file__).resolve().parents[2]
 SECRETS = {
@@ -33,7 +33,7 @@ def serve(args: list[str], env: dict[str, str] | None = None) -> subprocess.Comp
         env=full,
         capture_output=True,
         text=True,
-        timeout=120,
+        timeout=max(120.0, START_TIMEOUT),
         cwd=REPO,
     )
 
