@@ -186,8 +186,10 @@ CONTEXT_FIELDS: dict[str, tuple[str, ua.VariantType, Any]] = {
 }
 
 
-#: The longest session timeout granted, ms: asyncua clients' default request.
-SESSION_TIMEOUT_MS = 3_600_000
+#: The longest session timeout granted, ms. A vanished client's session (and its
+#: subscriptions) lives this long; asyncua's clients ask for an hour, which is too long
+#: on a plant network (issue 13 bounds it further), so they are granted 10 minutes.
+SESSION_TIMEOUT_MS = 600_000
 
 
 class OpcUaServer:
@@ -219,9 +221,8 @@ class OpcUaServer:
         # asyncua annotates SimpleRoleRuleset but accepts any PermissionRuleset.
         s.set_security_policy(policies, permission_ruleset=self.rules)  # type: ignore[arg-type]
         s.set_identity_tokens(tokens)
-        # asyncua's clients (uaread, uawrite, Client) ask for a 1 h session timeout and warn on
-        # every connect when granted less (asyncua's server default: 10 min). Grant what they ask:
-        # a vanished client's session then lingers for at most an hour.
+        # asyncua's clients (uaread, uawrite, Client) ask for 1 h and warn when granted less;
+        # the README's examples ask for what is granted (Client) or log errors only (the CLI).
         s.iserver.max_session_timeout_ms = SESSION_TIMEOUT_MS
         await self._certificates()
         self.ns = await s.register_namespace(NAMESPACE_URI)
