@@ -56,6 +56,21 @@ def _episodes(archive: str, entry_id: str, seeds: Sequence[int]) -> dict[str, An
     }
 
 
+def weight_blind(entry: Any, samples: int = 64) -> bool:
+    """Whether an entry's action ignores the weights in its observation (a constant set point)."""
+    from sim_client.layout import OBSERVATION
+
+    rng = np.random.default_rng(0)
+    w_index = OBSERVATION.slice("weights")
+    for _ in range(samples):
+        obs = rng.uniform(OBSERVATION.low, OBSERVATION.high).astype(np.float32)
+        other = obs.copy()
+        other[w_index] = rng.dirichlet(np.ones(len(OBJECTIVES))).astype(np.float32)
+        if not np.array_equal(entry.act_raw(obs), entry.act_raw(other)):
+            return False
+    return True
+
+
 def calibration_share(
     stored: dict[str, tuple[NDArray[np.float64], NDArray[np.float64]]], fresh: dict[str, NDArray[np.float64]]
 ) -> tuple[int, int]:
@@ -81,28 +96,38 @@ def assess(
 
     store = PolicyStore(layouts_dict(), expected_config_hash=CellConfig().config_hash())
     loaded = store.load(archive)
-    ids = [SCRIPTED, *(e.id for e in loaded.entries)]
+    # Entries that share a weight-blind graph (a constant set point raced at several grid
+    # points) act identically on every seed: run one of them, and count the policy once
+    # in the variance split.
+    rep: dict[str, str] = {SCRIPTED: SCRIPTED}
+    first: dict[str, str] = {}
+    for e in loaded.entries:
+        key = e.file if weight_blind(e) else e.id
+        rep[e.id] = first.setdefault(key, e.id)
+    unique = sorted(set(rep.values()), key=list(rep.values()).index)
     runs: dict[str, dict[str, Any]] = {}
     with ProcessPoolExecutor(max_workers=workers) as pool:
-        futures = {pool.submit(_episodes, str(archive), i, list(seeds)): i for i in ids}
+        futures = {pool.submit(_episodes, str(archive), i, list(seeds)): i for i in unique}
         for n, fut in enumerate(futures, 1):
             runs[futures[fut]] = fut.result()
             if progress is not None:
-                progress(n, len(ids))
-    fresh = {i: np.asarray(r["scores"], dtype=np.float64) for i, r in runs.items()}
+                progress(n, len(unique))
+    fresh = {i: np.asarray(runs[r]["scores"], dtype=np.float64) for i, r in rep.items()}
+    ids = [SCRIPTED, *(e.id for e in loaded.entries)]
     stored = {e.id: (np.asarray(e.entry.objectives.mean), np.asarray(e.entry.objectives.ci95)) for e in loaded.entries}
     inside, pairs = calibration_share(stored, fresh)
     per_objective_inside = {
         name: float(np.mean([abs(fresh[k].mean(axis=0)[j] - m[j]) <= c[j] for k, (m, c) in stored.items()]))
         for j, name in enumerate(OBJECTIVES)
     }
-    table = np.stack([fresh[i] for i in ids])  # (policies, seeds, 6)
+    table = np.stack([fresh[i] for i in unique])  # (distinct policies, seeds, 6)
     split = {name: two_way_split(table[:, :, j])._asdict() for j, name in enumerate(OBJECTIVES)}
     ceiling = {name: ceiling_share(fresh[SCRIPTED][:, j]) for j, name in enumerate(OBJECTIVES)}
     return {
         "archive": str(archive),
         "seeds": [int(s) for s in seeds],
         "entries": len(loaded.entries),
+        "distinct_policies": len(unique),
         "calibration": {
             "inside": inside,
             "pairs": pairs,
@@ -111,7 +136,7 @@ def assess(
         },
         "variance_split": split,
         "scripted_at_ceiling": ceiling,
-        "collisions": {i: int(sum(r["collisions"])) for i, r in runs.items()},
+        "collisions": {i: int(sum(runs[r]["collisions"])) for i, r in rep.items()},
         "fresh_mean": {i: fresh[i].mean(axis=0).tolist() for i in ids},
         "stored_mean": {k: m.tolist() for k, (m, _) in stored.items()},
     }
@@ -121,7 +146,8 @@ def format_report(r: dict[str, Any]) -> str:
     """The assessment as a short text table."""
     cal = r["calibration"]
     lines = [
-        f"{r['archive']}: {r['entries']} entries, {len(r['seeds'])} fresh seeds ({r['seeds'][0]}..{r['seeds'][-1]})",
+        f"{r['archive']}: {r['entries']} entries ({r['distinct_policies']} distinct policies), "
+        f"{len(r['seeds'])} fresh seeds ({r['seeds'][0]}..{r['seeds'][-1]})",
         f"calibration: {cal['inside']}/{cal['pairs']} entry x objective pairs inside the stored 95 % CI "
         f"({100 * cal['share']:.1f} %)",
         "",

@@ -6,9 +6,9 @@ from pathlib import Path
 
 import numpy as np
 
-from sim_client.layout import OBJECTIVES
+from sim_client.layout import OBJECTIVES, OBSERVATION
 from tests.service.conftest import make_archive
-from training.assess import SCRIPTED, assess, calibration_share, format_report
+from training.assess import SCRIPTED, assess, calibration_share, format_report, weight_blind
 
 
 def test_calibration_counts_fresh_means_inside_the_stored_interval() -> None:
@@ -22,6 +22,7 @@ def test_assess_runs_every_entry_and_the_scripted_set_point(tmp_path: Path) -> N
     archive = make_archive(tmp_path / "a", 2)
     r = assess(archive, seeds=(70_000, 70_001), workers=1)
     assert r["entries"] == 2
+    assert 2 <= r["distinct_policies"] <= 3  # the scripted set point and one run per distinct entry
     assert set(r["collisions"]) == {SCRIPTED, "p000", "p001"}
     assert r["collisions"][SCRIPTED] == 0
     assert 0 <= r["calibration"]["inside"] <= r["calibration"]["pairs"] == 2 * len(OBJECTIVES)
@@ -29,3 +30,17 @@ def test_assess_runs_every_entry_and_the_scripted_set_point(tmp_path: Path) -> N
         s = r["variance_split"][name]
         assert abs(s["policy"] + s["seed"] + s["residual"] - 1.0) < 1e-9 or s["total_ss"] == 0.0
     assert "calibration:" in format_report(r)
+
+
+class _Entry:
+    def __init__(self, reads_weights: bool) -> None:
+        self.reads_weights = reads_weights
+
+    def act_raw(self, obs: np.ndarray) -> np.ndarray:
+        w = obs[OBSERVATION.slice("weights")]
+        return np.array([0.1 + (w[0] if self.reads_weights else 0.0)], dtype=np.float32)
+
+
+def test_weight_blind_tells_a_constant_from_a_preference_conditioned_policy() -> None:
+    assert weight_blind(_Entry(reads_weights=False))
+    assert not weight_blind(_Entry(reads_weights=True))
