@@ -70,6 +70,14 @@ ALIGN_TOL: Final = 0.0025
 GRASP_TIMEOUT: Final = 1.0
 #: Height kept above the grasp height while the jaws are not over the part, m.
 UNALIGNED_LIFT: Final = 0.006
+#: A descent gives up, rises to the hover height and re-plans the pick when the part
+#: has turned this far from the yaw the jaws were set for (rad): a knocked 100 x 30 mm
+#: bar turned by 9 degrees no longer fits between jaws open 45 mm, and the finger
+#: lands on it (seed 70004 of the default archive's calibration: 45 degrees, 55 N).
+YAW_REPLAN: Final = math.radians(5.0)
+#: ... or when the part got this far from the jaws (m): re-planning the approach
+#: catches up faster than the tracking servo chasing it at hover height.
+OFF_REPLAN: Final = 0.08
 
 
 @dataclass
@@ -146,6 +154,7 @@ class _Job:
     lift_target: Vec = field(default_factory=lambda: np.zeros(3))
     lead: float = 0.0  # time until the approach meets the part
     aligned: bool = False
+    retreat: bool = False  # rising to re-plan: the part turned or got away
     z_progress: float = 0.0  # s along the descent profile
     z_from: float = 0.0
     z_dur: float = 0.0
@@ -441,6 +450,8 @@ class PickPlaceController:
         z = self.hover_z(job.dims[2], cfg.clearance) if self.phase == "approach" else gz
         here = np.array([x, y, z])
         velocity_mode = self.phase != "approach"
+        if self.phase == "descend" and (job.retreat or self._must_replan(job, tracked, s, x, y)):
+            return self._retreat(s, cfg)
         if self.phase == "approach":
             q, qd = self._approach_target(s, cfg, interp, here), np.zeros(6)
         else:
@@ -464,6 +475,25 @@ class PickPlaceController:
                 return aborted
         rate = CLOSE_SPEED if self.phase == "grasp" else OPEN_SPEED
         return Command(q, qd, self.jaw_target, rate, self.phase, velocity_mode=velocity_mode)
+
+    def _must_replan(self, job: _Job, tr: Track, s: Sensed, x: float, y: float) -> bool:
+        """Whether the part turned away from the jaws' yaw, or got far from them, during the descent."""
+        period = specs.OBJECT_TYPES[classify(job.dims)].symmetry
+        drift = (job.yaw - math.pi / 2 - tr.yaw + period / 2) % period - period / 2
+        off = float(np.hypot(s.tcp_pos[0] - x, s.tcp_pos[1] - y))
+        return abs(drift) > YAW_REPLAN or off > OFF_REPLAN
+
+    def _retreat(self, s: Sensed, cfg: Settings) -> Command:
+        """Rise straight up to the hover height with the jaws as they are, then give the job up."""
+        job = self.job
+        assert job is not None
+        job.retreat = True
+        hover = self.hover_z(job.dims[2], cfg.clearance)
+        if float(s.tcp_pos[2]) >= hover - 0.005:
+            return self._abort(s)
+        up = np.array([float(s.tcp_pos[0]), float(s.tcp_pos[1]), hover])
+        q, qd = self._servo(up, job.yaw, 0.0, cfg.speed, s)
+        return Command(q, qd, self.jaw_target, OPEN_SPEED, self.phase, velocity_mode=True)
 
     def _approach_target(self, s: Sensed, cfg: Settings, interp: JointInterpolator, here: Vec) -> Vec:
         """Hover point just downstream of where the part will be when the arm arrives."""

@@ -104,3 +104,37 @@ def test_coulomb_minimum_formula(accel: float) -> None:
     # 2 mu F >= m (g + a): the two pads share the load.
     f = specs.min_grip_force(0.125, accel, mu=0.6)
     assert 2 * 0.6 * f == pytest.approx(0.125 * (9.81 + accel))
+
+
+def _turn_part(cell: Cell, part: int, angle: float) -> None:
+    """Turn a part about the vertical by `angle` (rad), as a knock from a finger would."""
+    qa = cell._obj_qadr[part]
+    q = cell.data.qpos[qa + 3 : qa + 7].copy()
+    turn = np.array([np.cos(angle / 2), 0.0, 0.0, np.sin(angle / 2)])
+    out = np.zeros(4)
+    mujoco.mju_mulQuat(out, turn, q)
+    cell.data.qpos[qa + 3 : qa + 7] = out
+    mujoco.mj_forward(cell.model, cell.data)
+
+
+@pytest.mark.parametrize(("seed", "degrees"), [(1000, 60.0), (1001, 60.0), (1002, 40.0)])
+def test_a_part_turned_under_the_descending_jaws_is_re_picked_not_pressed(seed: int, degrees: float) -> None:
+    # Seed 70004 of the default archive's calibration: a bar knocked 45 degrees
+    # came back under jaws still set for its old yaw, and a finger tip pressed it
+    # into the belt at 55 N. Without the re-plan these three cases press a part
+    # (81-117 N) or lose it.
+    cell = Cell(CellConfig(person_enabled=False))
+    cell.reset(seed)
+    action = scripted_action()
+    turned: int | None = None
+    for _ in range(1200):
+        job = cell.controller.job
+        if turned is None and cell.controller.phase == "descend" and job is not None and job.z_progress == 0.0:
+            turned = job.part
+            _turn_part(cell, turned, np.radians(degrees))
+        cell.step(action)
+        if turned is not None and cell.parts[turned].state in ("placed", "missed", "dropped", "misrouted"):
+            break
+    assert turned is not None, "the scripted controller never descended onto a part"
+    assert cell.kpi.collisions == 0, cell.kpi.collision_kinds
+    assert cell.parts[turned].state == "placed", cell.parts[turned].state
