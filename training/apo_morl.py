@@ -36,18 +36,18 @@ from numpy.typing import NDArray
 from tqdm import tqdm
 
 from sim_client import layout
-from sim_client.cell import Cell
 from sim_client.config import CellConfig
 from sim_client.env import SortingCellEnv
 from sim_client.scripted import scripted_action
-from training.agent import ApoMorlAgent, TorchPolicy
+from training.agent import ApoMorlAgent
 from training.config import ApoMorlConfig
-from training.evaluate import archive_grid, hypervolume, run_episodes
+from training.evaluate import archive_grid, hypervolume
 from training.nets import Actor
 from training.preferences import AdaptivePreferences, project_to_simplex_with_floor, sample_episode_weights
 from training.racing import Candidate, Episode, RacingArchive
 from training.replay import PrioritizedReplay
 from training.seeds import SELECTION_SEEDS, train_seed
+from training.selection_pool import PolicySpec, SelectionPool
 from training.setpoints import ScoreModel, best_for, candidate_pool, latin_hypercube, propose
 
 log = logging.getLogger(__name__)
@@ -141,7 +141,9 @@ class ConstantPolicy:
 class ApoMorlTrainer:
     """Runs (or resumes) one APO-MORL training run into `run_dir`."""
 
-    def __init__(self, cfg: ApoMorlConfig, run_dir: Path, cell_config: CellConfig | None = None) -> None:
+    def __init__(
+        self, cfg: ApoMorlConfig, run_dir: Path, cell_config: CellConfig | None = None, workers: int = 1
+    ) -> None:
         self.cfg = cfg
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
@@ -152,7 +154,8 @@ class ApoMorlTrainer:
         self.state = TrainState()
         self.rng = np.random.default_rng(cfg.seed)
         self.env = SortingCellEnv(self.cell_config)
-        self.eval_cell = Cell(self.cell_config)
+        # Selection episodes (most of a run's ticks) run on `workers` processes.
+        self.selection = SelectionPool(self.cell_config, workers)
         self.grid = archive_grid()
         self.archive = RacingArchive(self.grid, SELECTION_SEEDS, cfg.archive_episodes, cfg.archive_screen)
         self.selection_ticks = 0
@@ -223,19 +226,18 @@ class ApoMorlTrainer:
         log.info("resumed from episode %d (%d ticks, stage %d)", self.state.episode, self.state.ticks, self.state.stage)
 
     # --- the archive -------------------------------------------------------------
-    def _policy_for(self, cand: Candidate) -> Any:
+    def _policy_spec(self, cand: Candidate) -> PolicySpec:
         if cand.snapshot in self._constants:
-            return ConstantPolicy(self._constants[cand.snapshot])
-        actor = Actor(self.cfg.actor_hidden)
-        actor.load_state_dict(self.state.snapshots[cand.snapshot])
-        return TorchPolicy(actor)
+            return ("constant", self._constants[cand.snapshot])
+        state = {k: v.detach().cpu().numpy() for k, v in self.state.snapshots[cand.snapshot].items()}
+        return ("actor", self.cfg.actor_hidden, state)
 
     def _evaluate(self, cand: Candidate, g: int | None, seeds: Sequence[int]) -> list[Episode]:
         """Selection episodes of a candidate (with grid preference g in its observation)."""
         w = self.grid[g] if g is not None else np.full(layout.N_OBJECTIVES, 1.0 / layout.N_OBJECTIVES)
         out = []
-        for scores, kpis in run_episodes(self._policy_for(cand), w, seeds, self.eval_cell):
-            self.selection_ticks += self.eval_cell.steps
+        for scores, kpis, steps in self.selection.run(self._policy_spec(cand), w, seeds):
+            self.selection_ticks += steps
             out.append(Episode(scores, int(kpis["collisions"]), kpis))
         return out
 
@@ -477,6 +479,7 @@ class ApoMorlTrainer:
         finally:
             bar.close()
             log_file.close()
+            self.selection.close()
         return self.write_outputs()
 
     def write_outputs(self) -> dict[str, Any]:

@@ -55,6 +55,9 @@ def train(
     ] = None,
     evaluate: Annotated[bool, typer.Option(help="Run the shared evaluation protocol afterwards.")] = True,
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
+    workers: Annotated[
+        int, typer.Option(min=1, help="APO-MORL: processes for the archive's selection episodes (same results).")
+    ] = 2,
 ) -> None:
     """Train one algorithm; APO-MORL resumes from RUN_DIR/checkpoint.pt when it exists."""
     _need_train_extra()
@@ -70,9 +73,9 @@ def train(
     out.mkdir(parents=True, exist_ok=True)
     cell = cell_config_for(budget or "small")
     if algo == "apo-morl" and budget is None:
-        req = TrainRequest(algo, seed, 0, out, progress, cell, episodes=episodes or 200)
+        req = TrainRequest(algo, seed, 0, out, progress, cell, episodes=episodes or 200, workers=workers)
     else:
-        req = TrainRequest(algo, seed, budget_ticks(budget or "small"), out, progress, cell)
+        req = TrainRequest(algo, seed, budget_ticks(budget or "small"), out, progress, cell, workers=workers)
     trained = ALGORITHMS[algo](req)
     console.print(
         f"{algo} seed {seed}: trained on {trained.ticks} ticks in {trained.wall_s / 60:.1f} min; "

@@ -44,6 +44,9 @@ class TrainRequest:
     episodes: int | None = None  # APO-MORL only: an episode cap instead of a tick budget
     #: APO-MORL only: config fields set for this run (experiments such as more updates per decision).
     overrides: dict[str, Any] = field(default_factory=dict)
+    #: APO-MORL only: processes for the archive's selection episodes (the results do not
+    #: depend on it). A comparison runs its trainings in parallel and keeps 1.
+    workers: int = 1
 
 
 @dataclass

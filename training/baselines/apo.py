@@ -48,7 +48,7 @@ def apply_overrides(cfg: ApoMorlConfig, overrides: dict[str, Any]) -> ApoMorlCon
 
 def train(req: TrainRequest) -> Trained:
     cfg = config_for(req)
-    trainer = ApoMorlTrainer(cfg, req.out_dir, req.cell_config)
+    trainer = ApoMorlTrainer(cfg, req.out_dir, req.cell_config, workers=req.workers)
     if trainer.checkpoint_path.exists():
         trainer.load_checkpoint()
     summary = trainer.run(progress=req.progress)
