@@ -32,6 +32,10 @@ bench_app.command("store")(store_cli.store)
 bench_app.command("latency")(service_cli.latency)
 app.add_typer(bench_app, name="bench")
 
+audit_app = typer.Typer(no_args_is_help=True, help="The service's audit log.")
+audit_app.command("verify")(service_cli.audit_verify)
+app.add_typer(audit_app, name="audit")
+
 
 def main() -> None:
     """Console entry point."""

@@ -78,6 +78,14 @@ class Selection:
 
 
 @dataclass(frozen=True, slots=True)
+class PreparedArchive:
+    """A validated, preloaded archive that is not active yet (`PolicyStore.prepare`)."""
+
+    archive: LoadedArchive
+    selector: Selector
+
+
+@dataclass(frozen=True, slots=True)
 class ArchiveRecord:
     """One retained archive, as history() reports it."""
 
@@ -190,8 +198,19 @@ class PolicyStore:
         A pin survives the swap when the new archive has an entry with the same id;
         otherwise it is dropped (logged), since that policy no longer exists.
         """
+        return self.activate(self.prepare(path))
+
+    def prepare(self, path: str | Path) -> PreparedArchive:
+        """The validation half of `load`: check and preload `path` beside the serving archive.
+
+        Changes nothing, so a caller can record the change (audit) before it `activate`s.
+        """
         archive = load_archive(path, self.expected_layouts, self.expected_config_hash)
-        selector = archive.selector(self.distance_weights)
+        return PreparedArchive(archive, archive.selector(self.distance_weights))
+
+    def activate(self, prepared: PreparedArchive) -> LoadedArchive:
+        """The swap half of `load`: make a prepared archive the active one."""
+        archive, selector = prepared.archive, prepared.selector
         with self._write_lock:
             old = self._state
             self._versions += 1

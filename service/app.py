@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import time
 from collections.abc import AsyncIterator, Awaitable, Callable
@@ -9,13 +10,14 @@ from contextlib import asynccontextmanager
 from pathlib import Path
 
 from fastapi import FastAPI, Request, Response
+from fastapi.responses import JSONResponse
 from fastapi.routing import APIRoute
 from fastapi_offline import FastAPIOffline
 
 from policy_store import PolicyStore
 from service.api.routes import api, health
 from service.api.ui import ui
-from service.audit import AuditLog
+from service.audit import AuditLog, AuditUnavailableError
 from service.metrics import Metrics
 from service.opcua_server import OpcUaServer
 from service.runtime import SYSTEM, Runtime
@@ -73,13 +75,17 @@ def create_app(settings: Settings, store: PolicyStore | None = None) -> FastAPI:
             policies = new_store(settings)
             archive = policies.load(path)  # a bad archive at start-up is fatal: there is nothing to fall back to
         log.info("archive %s: %d entries from %s", archive.archive_id, len(archive.entries), path)
-        audit = AuditLog(settings.data_dir / "audit.db")
         metrics = Metrics()
+        audit = AuditLog(
+            settings.data_dir / "audit.db",
+            on_failure=lambda action, _: metrics.audit_failures.labels(action=action).inc(),
+        )
         runtime = Runtime(settings, policies, audit, metrics, Cell(cell_config))
         opcua = OpcUaServer(runtime, settings)
         app.state.runtime = runtime
         app.state.api_keys = settings.api_keys()
         app.state.opcua = opcua
+        # Fail closed from the start: a service that cannot audit does not come up.
         await audit.record(
             SYSTEM.name, SYSTEM.role, SYSTEM.interface, "startup", None, archive.archive_id, detail=f"archive {path}"
         )
@@ -93,15 +99,16 @@ def create_app(settings: Settings, store: PolicyStore | None = None) -> FastAPI:
             # SIGTERM lands here via uvicorn: brake the arm, close OPC UA sessions, flush the audit log.
             await runtime.shutdown()
             await opcua.stop()
-            await audit.record(
-                SYSTEM.name,
-                SYSTEM.role,
-                SYSTEM.interface,
-                "shutdown",
-                None,
-                None,
-                detail=f"{runtime.counts['ticks']} ticks, {runtime.counts['missed']} missed",
-            )
+            with contextlib.suppress(AuditUnavailableError):  # logged and counted; the stop goes on
+                await audit.record(
+                    SYSTEM.name,
+                    SYSTEM.role,
+                    SYSTEM.interface,
+                    "shutdown",
+                    None,
+                    None,
+                    detail=f"{runtime.counts['ticks']} ticks, {runtime.counts['missed']} missed",
+                )
             audit.close()
             log.info("service stopped cleanly")
 
@@ -118,6 +125,13 @@ def create_app(settings: Settings, store: PolicyStore | None = None) -> FastAPI:
     app.include_router(health)
     app.include_router(api)
     app.include_router(ui)  # the operator page; its lifespan runs the cell renderer inside the app's
+
+    @app.exception_handler(AuditUnavailableError)
+    async def audit_unavailable(request: Request, exc: AuditUnavailableError) -> JSONResponse:
+        # Raised before the change was applied (service/runtime.py): refuse it, loudly.
+        return JSONResponse(
+            {"detail": f"{exc}; the change was not applied"}, status_code=503, headers={"Retry-After": "10"}
+        )
 
     @app.middleware("http")
     async def docs_csp(request: Request, call_next: Callable[[Request], Awaitable[Response]]) -> Response:

@@ -156,7 +156,8 @@ class AuditLog:
             # from the end leave a gap that `verify` reports even after new rows.
             seq = db.execute("SELECT seq FROM sqlite_sequence WHERE name = 'audit'").fetchone()
             top = db.execute("SELECT max(id) FROM audit").fetchone()[0] or 0
-            row = (max(int(seq[0]) if seq else 0, int(top)) + 1, ts, *fields)
+            rid = max(int(seq[0]) if seq else 0, int(top)) + 1
+            row = (rid, ts, *fields)
             db.execute(
                 f"INSERT INTO audit ({COLUMNS}, hash) VALUES (?,?,?,?,?,?,?,?,?,?)",
                 (*row, chain(prev, row)),
@@ -167,7 +168,7 @@ class AuditLog:
                 with contextlib.suppress(sqlite3.Error):
                     db.execute("ROLLBACK")
             raise
-        return int(row[0])  # type: ignore[call-overload]
+        return rid
 
     async def record(
         self,

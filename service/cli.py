@@ -32,12 +32,16 @@ def serve(
         ),
     ] = False,
     debug: Annotated[bool, typer.Option("--debug", envvar="APO_DEBUG", help="tracebacks for start-up errors")] = False,
+    tls_certfile: Annotated[
+        Path | None, typer.Option(help="PEM certificate: serve REST over HTTPS (APO_TLS_CERTFILE)")
+    ] = None,
+    tls_keyfile: Annotated[Path | None, typer.Option(help="its PEM private key (APO_TLS_KEYFILE)")] = None,
 ) -> None:
     """Serve the archive: REST on --http-port, OPC UA on --opcua-port, the cell at 20 Hz."""
     from service.startup import StartupError
 
     try:
-        server = _prepare(archive, http_port, opcua_port, data_dir, env_file, dev)
+        server = _prepare(archive, http_port, opcua_port, data_dir, env_file, dev, tls_certfile, tls_keyfile)
     except StartupError as exc:
         if debug:
             raise
@@ -64,6 +68,8 @@ def _prepare(
     data_dir: Path | None,
     env_file: Path | None,
     dev: bool,
+    tls_certfile: Path | None = None,
+    tls_keyfile: Path | None = None,
 ) -> uvicorn.Server:
     """Settings, secrets, data directory, ports and archive, cheapest first; a uvicorn server ready to run.
 
@@ -75,13 +81,21 @@ def _prepare(
     from service import startup
     from service.app import archive_path, create_app, new_store
 
-    given: dict[str, Any] = {"archive": archive, "http_port": http_port, "opcua_port": opcua_port, "data_dir": data_dir}
+    given: dict[str, Any] = {
+        "archive": archive,
+        "http_port": http_port,
+        "opcua_port": opcua_port,
+        "data_dir": data_dir,
+        "tls_certfile": tls_certfile,
+        "tls_keyfile": tls_keyfile,
+    }
     overrides = {k: v for k, v in given.items() if v is not None}
     if dev:
         overrides["dev"] = True
     settings = startup.load_settings(overrides, env_file)
     startup.check_secrets(settings)
     startup.check_data_dir(settings.data_dir, overrides)
+    startup.check_tls(settings, overrides)
     startup.check_ports(settings)
     logging.basicConfig(level=settings.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     # asyncua logs every session and subscription at INFO; keep it to warnings.
@@ -100,6 +114,8 @@ def _prepare(
         access_log=False,
         lifespan="on",
         timeout_graceful_shutdown=5,
+        ssl_certfile=str(settings.tls_certfile) if settings.tls_certfile else None,
+        ssl_keyfile=str(settings.tls_keyfile) if settings.tls_keyfile else None,
     )
     return uvicorn.Server(config)
 
@@ -151,3 +167,31 @@ def latency(
     if json_out is not None:
         write_json(result, json_out)
         typer.echo(f"raw results: {json_out}", err=True)
+
+
+def audit_verify(
+    data_dir: Annotated[
+        Path, typer.Option(envvar="APO_DATA_DIR", help="the service's data directory (holds audit.db)")
+    ] = Path("data"),
+) -> None:
+    """Check the audit log's hash chain: OK with the row count, or the first bad row and exit 1."""
+    import sqlite3
+
+    from service.audit import verify
+
+    path = data_dir / "audit.db"
+    if not path.is_file():
+        typer.echo(f"error: no audit log at {path}", err=True)
+        typer.echo("hint: pass the service's --data-dir (APO_DATA_DIR)", err=True)
+        raise typer.Exit(2)
+    try:
+        result = verify(path)
+    except sqlite3.Error as exc:
+        typer.echo(f"error: {path} is not a readable audit log: {exc}", err=True)
+        raise typer.Exit(1) from exc
+    if result.ok:
+        typer.echo(f"OK: {result.rows} rows, chain intact; head {result.head}")
+        return
+    typer.echo(f"FAILED at row {result.bad_id}: {result.problem}")
+    typer.echo(f"the {result.rows} rows before it chain correctly (head {result.head})")
+    raise typer.Exit(1)

@@ -45,6 +45,9 @@ class Metrics:
         self.switches = Counter("apo_switches_total", "policy switches", ["interface"], registry=r)
         self.fallbacks = Counter("apo_fallbacks_total", "ticks run by the scripted fallback", ["reason"], registry=r)
         self.rejected = Counter("apo_rejected_inputs_total", "refused requests and writes", ["interface"], registry=r)
+        self.audit_failures = Counter(
+            "apo_audit_write_failures_total", "audit records that could not be written", ["action"], registry=r
+        )
         self.fallback_active = Gauge("apo_fallback_active", "1 while the last tick ran the fallback", registry=r)
         self.loop_running = Gauge("apo_loop_running", "1 while the control loop runs", registry=r)
         self.protective_stop = Gauge("apo_protective_stop", "1 during a protective stop", registry=r)

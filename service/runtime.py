@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import copy
 import logging
 import math
 import time
@@ -24,9 +25,9 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from policy_store import ArchiveError, ContextAdapter, PolicyStore, ProductionContext
+from policy_store import ArchiveError, ContextAdapter, NothingToRollBackError, PolicyStore, ProductionContext
 from policy_store.store import Selection
-from service.audit import AuditLog
+from service.audit import AuditLog, AuditUnavailableError
 from service.metrics import Metrics
 from service.settings import Role, Settings
 from sim_client import layout
@@ -42,6 +43,9 @@ RunState = Literal["running", "stopped", "estop"]
 LATE_THRESHOLD = 0.001  # s: a tick starting later than this after its deadline is "late"
 WINDOW = 2400  # ticks kept for the rolling loop statistics (2 min at 20 Hz)
 SAMPLES = 24_000  # raw tick samples kept for the benchmark (20 min at 20 Hz)
+#: Commands that only take motion away: they act even when the audit log is down (safety first).
+HALTS: frozenset[str] = frozenset({"estop", "stop"})
+HALT_AUDIT_TIMEOUT = 2.0  # s a stop's response waits for its audit record before saying it is unconfirmed
 
 
 class InputError(ValueError):
@@ -78,6 +82,14 @@ def check_weights(weights: Sequence[float] | NDArray[np.floating]) -> NDArray[np
     if w.sum() <= 0:
         raise InputError("weights must not all be zero")
     return w / w.sum()
+
+
+@dataclass(frozen=True)
+class ControlOutcome:
+    """The run state after a command; `audit_error` when a stop took effect without its audit record."""
+
+    state: RunState
+    audit_error: str | None = None
 
 
 @dataclass
@@ -184,6 +196,8 @@ class Runtime:
         self.state: RunState = "stopped"
         self.selection: Selection = store.select(self.requested)
         self.pending: PendingSwitch | None = None
+        self._changes = asyncio.Lock()  # validate, audit, apply: one change at a time
+        self._halts = 0  # stops and e-stops so far: a start or reset recorded meanwhile is not applied
         self.snapshot = TickSnapshot()
         self.listeners: list[Callable[[TickSnapshot], None]] = []
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="control")
@@ -211,7 +225,7 @@ class Runtime:
         }
         self._held_fallback: str | None = None
         self.last_switch: dict[str, Any] | None = None
-        self._tasks: set[asyncio.Task[Any]] = set()
+        self._tasks: set[asyncio.Future[Any]] = set()
         self.stack.reset(self._seed, self.selection.entry.weights)
         d = self.cell.data
         self.render_state = RenderState(0.0, d.qpos.copy(), d.mocap_pos.copy(), d.mocap_quat.copy())
@@ -257,129 +271,188 @@ class Runtime:
         self.counts["rejected"] += 1
         self.metrics.rejected.labels(interface=interface).inc()
 
+    # Every change: validate, audit, then apply, under `_changes` so that two requests
+    # never interleave between their audit record and their effect. The result is built
+    # from what was applied, never read back after an await. A change whose record does
+    # not reach the disk raises AuditUnavailableError before anything changed.
     async def set_priorities(
         self, weights: Sequence[float], actor: Actor, received: float | None = None
     ) -> dict[str, Any]:
         t = received if received is not None else time.monotonic()
-        try:
-            w = check_weights(weights)
-        except InputError:
-            self.reject(actor.interface)
-            raise
-        old = self.requested.tolist()
-        self.requested = w
-        await self.audit.record(actor.name, actor.role, actor.interface, "priorities", old, w.tolist())
-        return await self._reselect(actor, t)
+        async with self._changes:
+            try:
+                w = check_weights(weights)
+            except InputError:
+                self.reject(actor.interface)
+                raise
+            selection = self._select(w)
+            await self._audit(actor, "priorities", self.requested.tolist(), w.tolist())
+            return self._commit(w, selection, actor, t)
 
     async def set_context(
         self, context: ProductionContext, actor: Actor, received: float | None = None
     ) -> dict[str, Any]:
         t = received if received is not None else time.monotonic()
-        old_ctx, old_w = self.context.model_dump(), self.requested.tolist()
-        self.context = context
-        self.requested = np.asarray(self.adapter.update(context), dtype=np.float64)
-        await self.audit.record(
-            actor.name,
-            actor.role,
-            actor.interface,
-            "context",
-            old_ctx,
-            context.model_dump(),
-            detail=f"weights {old_w} -> {self.requested.tolist()}",
-        )
-        return await self._reselect(actor, t)
+        async with self._changes:
+            # The adapter smooths successive contexts: update a copy, keep it only once audited.
+            # (update() assigns a new array, so a shallow copy shares nothing it mutates.)
+            adapter = copy.copy(self.adapter)
+            w = np.asarray(adapter.update(context), dtype=np.float64)
+            selection = self._select(w)
+            await self._audit(
+                actor,
+                "context",
+                self.context.model_dump(),
+                context.model_dump(),
+                detail=f"weights {self.requested.tolist()} -> {w.tolist()}",
+            )
+            self.adapter = adapter
+            return self._commit(w, selection, actor, t, context)
 
     async def pin(self, entry_id: str, actor: Actor, received: float | None = None) -> dict[str, Any]:
         t = received if received is not None else time.monotonic()
-        old = self.store.pinned
-        try:
+        async with self._changes:
+            try:
+                self.store.active.entry(entry_id)  # UnknownEntryError, before anything changes
+            except ArchiveError:
+                self.reject(actor.interface)
+                raise
+            await self._audit(actor, "pin", self.store.pinned, entry_id)
             self.store.pin(entry_id)
-        except ArchiveError:
-            self.reject(actor.interface)
-            raise
-        await self.audit.record(actor.name, actor.role, actor.interface, "pin", old, entry_id)
-        return await self._reselect(actor, t)
+            return self._commit(self.requested, self._select(self.requested), actor, t)
 
     async def unpin(self, actor: Actor, received: float | None = None) -> dict[str, Any]:
         t = received if received is not None else time.monotonic()
-        old = self.store.pinned
-        self.store.unpin()
-        await self.audit.record(actor.name, actor.role, actor.interface, "unpin", old, None)
-        return await self._reselect(actor, t)
+        async with self._changes:
+            await self._audit(actor, "unpin", self.store.pinned, None)
+            self.store.unpin()
+            return self._commit(self.requested, self._select(self.requested), actor, t)
 
     async def load_archive(self, path: Path, actor: Actor) -> dict[str, Any]:
-        """Validate and hot-swap an archive (in a thread: ONNX loading takes a while)."""
-        old = self.store.active.archive_id
+        """Validate an archive (in a thread: ONNX loading takes a while), audit, then hot-swap it."""
         loop = asyncio.get_running_loop()
         try:
-            archive = await loop.run_in_executor(None, self.store.load, path)
+            prepared = await loop.run_in_executor(None, self.store.prepare, path)
         except ArchiveError as exc:
             self.reject(actor.interface)
-            await self.audit.record(
-                actor.name, actor.role, actor.interface, "archive_refused", old, str(path), detail=str(exc)
-            )
+            # Nothing changes either way, so a refusal's record is best effort (a failure is logged and counted).
+            with contextlib.suppress(AuditUnavailableError):
+                await self._audit(actor, "archive_refused", self.store.active.archive_id, str(path), detail=str(exc))
             raise
-        self.metrics.archive_version.set(self.store.version)
-        await self.audit.record(
-            actor.name,
-            actor.role,
-            actor.interface,
-            "archive",
-            old,
-            archive.archive_id,
-            detail=f"{len(archive.entries)} entries from {path}",
-        )
-        return {
-            "archive": archive.archive_id,
-            "entries": len(archive.entries),
-            **await self._reselect(actor, time.monotonic()),
-        }
+        archive = prepared.archive
+        async with self._changes:
+            await self._audit(
+                actor,
+                "archive",
+                self.store.active.archive_id,
+                archive.archive_id,
+                detail=f"{len(archive.entries)} entries from {path}",
+            )
+            self.store.activate(prepared)
+            self.metrics.archive_version.set(self.store.version)
+            selection = self._select(self.requested)
+            return {
+                "archive": archive.archive_id,
+                "entries": len(archive.entries),
+                **self._commit(self.requested, selection, actor, time.monotonic()),
+            }
 
     async def rollback(self, actor: Actor) -> dict[str, Any]:
-        old = self.store.active.archive_id
-        try:
+        async with self._changes:
+            history = self.store.history()
+            if len(history) < 2:
+                self.reject(actor.interface)
+                raise NothingToRollBackError("no previous archive to roll back to")
+            await self._audit(actor, "rollback", history[0].archive_id, history[1].archive_id)
             archive = self.store.rollback()
-        except ArchiveError:
-            self.reject(actor.interface)
-            raise
-        self.metrics.archive_version.set(self.store.version)
-        await self.audit.record(actor.name, actor.role, actor.interface, "rollback", old, archive.archive_id)
-        return {
-            "archive": archive.archive_id,
-            "entries": len(archive.entries),
-            **await self._reselect(actor, time.monotonic()),
-        }
+            self.metrics.archive_version.set(self.store.version)
+            selection = self._select(self.requested)
+            return {
+                "archive": archive.archive_id,
+                "entries": len(archive.entries),
+                **self._commit(self.requested, selection, actor, time.monotonic()),
+            }
 
     async def control(self, command: ControlCommand, actor: Actor) -> RunState:
-        old = self.state
-        if command == "estop":
-            self.state = "estop"
-        elif command == "reset":
-            if self.state == "estop":
-                self.state = "stopped"
-        elif command == "start":
-            if self.state == "estop":
-                self.reject(actor.interface)
-                raise InputError("the emergency stop is latched: reset it before starting")
-            self.state = "running"
-        elif command == "stop":
-            if self.state != "estop":
-                self.state = "stopped"
-        else:
+        """`run_command`, for callers that need only the resulting state (OPC UA)."""
+        return (await self.run_command(command, actor)).state
+
+    async def run_command(self, command: ControlCommand, actor: Actor) -> ControlOutcome:
+        """A run-state command. `estop` and `stop` act at once, audited or not; the others fail closed."""
+        if command in HALTS:
+            return await self._halt(command, actor)
+        if command not in ("start", "reset"):
             self.reject(actor.interface)
             raise InputError(f"unknown command {command!r}")
-        self.metrics.estop.set(1 if self.state == "estop" else 0)
-        await self.audit.record(actor.name, actor.role, actor.interface, command, old, self.state)
-        return self.state
+        async with self._changes:
+            old = self.state
+            if command == "start":
+                if old == "estop":
+                    self.reject(actor.interface)
+                    raise InputError("the emergency stop is latched: reset it before starting")
+                new: RunState = "running"
+            else:
+                new = "stopped" if old == "estop" else old
+            halts = self._halts
+            await self._audit(actor, command, old, new)
+            if self._halts != halts:
+                # A stop or e-stop came in while this was being recorded: it wins.
+                with contextlib.suppress(AuditUnavailableError):
+                    await self._audit(actor, "aborted", command, self.state, detail="a stop arrived first")
+                self.reject(actor.interface)
+                raise InputError(
+                    f"a stop arrived while the {command} was being recorded; the {command} was not applied"
+                )
+            self.state = new
+            self.metrics.estop.set(1 if new == "estop" else 0)
+            return ControlOutcome(new)
 
-    async def _reselect(self, actor: Actor, received: float) -> dict[str, Any]:
-        selection = self.store.select(self.requested, self.settings.selection_mode)
+    async def _halt(self, command: ControlCommand, actor: Actor) -> ControlOutcome:
+        """Stop first, then record: a stop never waits on, or fails with, the audit log."""
+        old = self.state
+        new: RunState = "estop" if command == "estop" or old == "estop" else "stopped"
+        self.state = new
+        self._halts += 1
+        self.metrics.estop.set(1 if new == "estop" else 0)
+        task = asyncio.ensure_future(self._audit(actor, command, old, new))
+        done, _ = await asyncio.wait({task}, timeout=HALT_AUDIT_TIMEOUT)
+        what = "emergency stop" if command == "estop" else "stop"
+        if not done:
+            self._keep(task)
+            error = f"the audit record was not confirmed within {HALT_AUDIT_TIMEOUT:g} s"
+        elif isinstance(task.exception(), AuditUnavailableError):
+            error = str(task.exception())
+        else:
+            task.result()  # anything else is a bug: raise it
+            return ControlOutcome(new)
+        message = f"{error}; the {what} took effect but is not in the audit log"
+        log.critical("%s by %s (%s): %s", what, actor.name, actor.interface, message)
+        return ControlOutcome(new, message)
+
+    def _select(self, requested: NDArray[np.float64]) -> Selection:
+        return self.store.select(requested, self.settings.selection_mode)
+
+    async def _audit(self, actor: Actor, action: str, old: Any, new: Any, detail: str | None = None) -> None:
+        await self.audit.record(actor.name, actor.role, actor.interface, action, old, new, detail)
+
+    def _commit(
+        self,
+        requested: NDArray[np.float64],
+        selection: Selection,
+        actor: Actor,
+        received: float,
+        context: ProductionContext | None = None,
+    ) -> dict[str, Any]:
+        """Apply an audited change of weights (and context) and its selection; no await, so nothing interleaves."""
         current = self.pending.selection if self.pending is not None else self.selection
         changed = selection.entry is not current.entry or selection.archive is not current.archive
+        self.requested = requested
+        if context is not None:
+            self.context = context
         if changed:
             self.pending = PendingSwitch(selection, received, actor)
         return {
-            "requested": self.requested.tolist(),
+            "requested": requested.tolist(),
             "entry": selection.id,
             "mode": selection.mode,
             "switch_pending": changed,
@@ -563,9 +636,18 @@ class Runtime:
 
     def _background(self, coro: Any) -> None:
         """Run a coroutine off the tick path, keeping a reference until it finishes."""
-        task = asyncio.get_running_loop().create_task(coro)
+        self._keep(asyncio.get_running_loop().create_task(coro))
+
+    def _keep(self, task: asyncio.Future[Any]) -> None:
+        # A switch record that fails is already logged and counted by the audit log;
+        # retrieve its exception so asyncio does not report it again.
         self._tasks.add(task)
-        task.add_done_callback(self._tasks.discard)
+        task.add_done_callback(self._forget)
+
+    def _forget(self, task: asyncio.Future[Any]) -> None:
+        self._tasks.discard(task)
+        if not task.cancelled():
+            task.exception()
 
     def loop_stats(self) -> dict[str, int | float]:
         def pct(values: deque[float], q: float) -> float:

@@ -66,10 +66,33 @@ class Settings(BaseSettings):
     log_level: str = "INFO"
     max_upload_mb: int = Field(100, gt=0)
 
+    # --- transport: TLS for REST, access to /metrics (issue 13) ---
+    tls_certfile: Path | None = None
+    """PEM certificate (chain) for HTTPS on the REST port, with `tls_keyfile`; unset: plain HTTP
+    (put a TLS reverse proxy in front instead, docs/deploy.md#https)."""
+    tls_keyfile: Path | None = None
+    """PEM private key of `tls_certfile` (unencrypted; keep it mode 0600)."""
+    metrics_require_key: bool | None = None
+    """/metrics only with a viewer (or higher) bearer key: it shows the e-stop state and the
+    archive ids. Default: required outside --dev, open in --dev."""
+
+    @property
+    def tls(self) -> bool:
+        return self.tls_certfile is not None or self.tls_keyfile is not None
+
+    @property
+    def metrics_key_required(self) -> bool:
+        return (not self.dev) if self.metrics_require_key is None else self.metrics_require_key
+
     @field_validator("data_dir")
     @classmethod
     def _absolute(cls, v: Path) -> Path:
         return v.expanduser().resolve()
+
+    @field_validator("tls_certfile", "tls_keyfile")
+    @classmethod
+    def _absolute_or_none(cls, v: Path | None) -> Path | None:
+        return None if v is None else v.expanduser().resolve()
 
     def api_keys(self) -> dict[str, Role]:
         """Bearer key -> role; dev mode fills in the documented development keys."""

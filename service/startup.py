@@ -12,6 +12,7 @@ import errno
 import json
 import re
 import socket
+import ssl
 import tempfile
 from collections.abc import Mapping
 from pathlib import Path
@@ -31,7 +32,15 @@ EXIT_CONFIG = 2
 EXIT_STARTUP = 3
 
 #: Settings that `serve` also takes as a flag.
-FLAGS = {"archive": "--archive", "http_port": "--http-port", "opcua_port": "--opcua-port", "data_dir": "--data-dir"}
+FLAGS = {
+    "archive": "--archive",
+    "http_port": "--http-port",
+    "opcua_port": "--opcua-port",
+    "data_dir": "--data-dir",
+    "tls_certfile": "--tls-certfile",
+    "tls_keyfile": "--tls-keyfile",
+}
+TLS_DOC = "docs/deploy.md#https"
 
 
 class StartupError(Exception):
@@ -114,6 +123,40 @@ def check_data_dir(path: Path, given: Mapping[str, Any]) -> None:
         raise StartupError(
             f"data directory {path} is not usable: {exc.strerror or exc}",
             f"choose a writable directory with {where}, or give this user write access to it",
+        ) from exc
+
+
+def check_tls(settings: Settings, given: Mapping[str, Any]) -> None:
+    """HTTPS: a certificate and its key, both readable, that load together (as uvicorn will load them)."""
+    if not settings.tls:
+        return
+    cert, key = settings.tls_certfile, settings.tls_keyfile
+    both = f"{_where('tls_certfile', given)} and {_where('tls_keyfile', given)}"
+    if cert is None or key is None:
+        missing = "tls_keyfile" if key is None else "tls_certfile"
+        raise StartupError(
+            f"HTTPS needs a certificate and its key; {_where(missing, given)} is not set",
+            f"set both {both}, or neither for plain HTTP ({TLS_DOC})",
+            code=EXIT_CONFIG,
+        )
+    for field, path in (("tls_certfile", cert), ("tls_keyfile", key)):
+        try:
+            with path.open("rb"):
+                pass
+        except OSError as exc:
+            raise StartupError(
+                f"TLS {'certificate' if field == 'tls_certfile' else 'key'} {path} is not readable: "
+                f"{exc.strerror or exc}",
+                f"point {_where(field, given)} at a PEM file this user can read ({TLS_DOC})",
+                code=EXIT_CONFIG,
+            ) from exc
+    try:
+        ssl.create_default_context(ssl.Purpose.CLIENT_AUTH).load_cert_chain(cert, key)
+    except (ssl.SSLError, ValueError) as exc:
+        raise StartupError(
+            f"TLS certificate {cert} and key {key} do not load: {_one_line(str(exc))}",
+            f"give {both} a PEM certificate and its unencrypted private key ({TLS_DOC})",
+            code=EXIT_CONFIG,
         ) from exc
 
 

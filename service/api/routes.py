@@ -11,14 +11,16 @@ from pathlib import Path
 from typing import Annotated, Literal
 
 import numpy as np
-from fastapi import APIRouter, File, HTTPException, Query, Request, UploadFile, status
+from fastapi import APIRouter, Depends, File, HTTPException, Query, Request, UploadFile, status
 from fastapi.responses import PlainTextResponse
+from fastapi.security import HTTPAuthorizationCredentials
 from prometheus_client import generate_latest
 from prometheus_client.exposition import CONTENT_TYPE_LATEST
 
 from policy_store import ArchiveError, NothingToRollBackError, ProductionContext, UnknownEntryError
 from policy_store.session import LoadedEntry
-from service.api.deps import Admin, Operator, RuntimeDep, Viewer, input_error
+from service.api.deps import Admin, Operator, RuntimeDep, Viewer, input_error, require
+from service.api.deps import _bearer as bearer
 from service.api.schemas import (
     ArchiveInfo,
     AuditList,
@@ -86,9 +88,19 @@ async def readyz(request: Request) -> Health:
     return Health(status="ok")
 
 
-@health.get("/metrics", response_class=PlainTextResponse, name="metrics", include_in_schema=True)
-async def metrics(request: Request) -> PlainTextResponse:
+@health.get(
+    "/metrics",
+    response_class=PlainTextResponse,
+    name="metrics",
+    include_in_schema=True,
+    responses={401: {"description": "APO_METRICS_REQUIRE_KEY is on and no valid key was given"}},
+)
+async def metrics(
+    request: Request, creds: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]
+) -> PlainTextResponse:
     rt: Runtime = request.app.state.runtime
+    if rt.settings.metrics_key_required:  # it shows the e-stop state and the archive ids
+        require("viewer")(request, creds)
     return PlainTextResponse(generate_latest(rt.metrics.registry), media_type=CONTENT_TYPE_LATEST)
 
 
@@ -282,6 +294,7 @@ async def rollback_archive(rt: RuntimeDep, actor: Admin) -> SwitchResult:
 @api.post(
     "/control/{command}",
     response_model=ControlResult,
+    response_model_exclude_none=True,
     name="control",
     tags=["control"],
     responses={409: {"description": "not allowed in the current state"}},
@@ -290,9 +303,10 @@ async def control(
     command: Literal["start", "stop", "estop", "reset"], rt: RuntimeDep, actor: Operator
 ) -> ControlResult:
     try:
-        return ControlResult(state=await rt.control(command, actor))
+        outcome = await rt.run_command(command, actor)
     except InputError as exc:
         raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from exc
+    return ControlResult(state=outcome.state, audit_error=outcome.audit_error)
 
 
 @api.get("/audit", response_model=AuditList, name="audit", tags=["audit"])

@@ -83,11 +83,14 @@ class Status(BaseModel):
 
 class ControlResult(BaseModel):
     state: str
+    audit_error: str | None = Field(
+        None, description="set when a stop or e-stop took effect but its audit record could not be written"
+    )
 
 
 class AuditOut(BaseModel):
     id: int
-    ts: float
+    ts: str = Field(description="ISO 8601, UTC")
     actor: str
     role: str
     interface: str

@@ -130,7 +130,9 @@ class Service:
 
     def metric(self, name: str, labels: str = "") -> float:
         """The value of one sample on /metrics (0 when absent)."""
-        text = httpx.get(f"{self.url}/metrics", timeout=5.0).text
+        # /metrics needs a viewer key outside --dev (APO_METRICS_REQUIRE_KEY); any key passes in dev.
+        auth = {"Authorization": f"Bearer {self.key('viewer')}"}
+        text = httpx.get(f"{self.url}/metrics", headers=auth, timeout=5.0).text
         prefix = f"{name}{{{labels}}}" if labels else name
         total = 0.0
         for line in text.splitlines():

@@ -53,7 +53,8 @@ def test_health_status_and_metrics(service: Service) -> None:
     before = service.metric("apo_ticks_total")
     service.wait_ticks(10)
     assert service.metric("apo_ticks_total") >= before + 10
-    text = httpx.get(f"{service.url}/metrics").text
+    with service.client("viewer") as c:
+        text = c.get("/metrics").text
     # Histogram buckets reach down to 10 us.
     assert 'apo_inference_seconds_bucket{le="1e-05"}' in text
     assert "apo_http_request_seconds_count" in text

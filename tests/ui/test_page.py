@@ -270,7 +270,8 @@ def test_stream_refuses_a_bad_key_and_counts_it(browser: Browser, svc: Service) 
 
 
 def test_renderer_metrics_are_exported(svc: Service) -> None:
-    text = httpx.get(f"{svc.url}/metrics").text
+    with svc.client("viewer") as c:
+        text = c.get("/metrics").text
     for name in ("apo_render_seconds_bucket", "apo_render_frames_total", "apo_render_fps", "apo_ui_streams"):
         assert name in text
     assert svc.metric("apo_render_frames_total") > 0
