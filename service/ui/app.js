@@ -643,7 +643,7 @@
       const body = $("#audit tbody");
       body.replaceChildren(...r.records.map((a) => {
         const tr = el("tr", { class: `a-${a.action}` });
-        tr.append(el("td", {}, new Date(a.ts * 1000).toLocaleTimeString()), el("td", {}, a.actor),
+        tr.append(el("td", {}, new Date(a.ts).toLocaleTimeString()), el("td", {}, a.actor),
           el("td", {}, a.interface), el("td", {}, a.action), el("td", {}, change(a.old, a.new)));
         if (a.detail) tr.title = a.detail;
         return tr;
