@@ -301,3 +301,40 @@ async def test_opcua_writes_and_methods_get_a_bad_status_and_change_nothing(app:
     assert ua.StatusCode(write.value.code).is_bad() and ua.StatusCode(call.value.code).is_bad()
     assert after == before
     assert stopped == "estop" and app.runtime.state == "estop"
+
+
+async def test_interleaved_changes_each_get_their_own_result_and_attribution(app: InProcess) -> None:
+    """Two PUTs whose audit writes overlap: each answer is its own weights and entry, and the log's order is the
+    order they took effect in."""
+    async with app.client("operator") as c:
+        assert (await c.delete("/api/v1/policies/pin")).status_code == 200
+    candidates = [[1.0 if i == k else 0.02 for i in range(6)] for k in range(6)]
+    chosen = {app.runtime.store.select(w).id: w for w in candidates}
+    assert len(chosen) >= 2, "the archive picks one entry for every corner"
+    (id1, w1), (id2, w2) = list(chosen.items())[:2]
+    original = app.disk.execute
+
+    def slow(sql: str, *args: Any) -> sqlite3.Cursor:
+        if sql.startswith("INSERT"):
+            time.sleep(0.3)
+        return original(sql, *args)
+
+    app.disk.execute = slow  # type: ignore[method-assign]
+    try:
+        async with app.client("operator") as a, app.client("admin") as b:
+            r1, r2 = await asyncio.gather(
+                a.put("/api/v1/priorities", json={"weights": w1}), b.put("/api/v1/priorities", json={"weights": w2})
+            )
+    finally:
+        app.disk.execute = original  # type: ignore[method-assign]
+    for r, w, entry in ((r1, w1, id1), (r2, w2, id2)):
+        assert r.status_code == 200, r.text
+        assert r.json()["requested"] == pytest.approx([x / sum(w) for x in w])
+        assert r.json()["entry"] == entry
+    async with app.client("viewer") as c:
+        rows = (await c.get("/api/v1/audit", params={"action": "priorities", "limit": 2})).json()["records"]
+        now = (await c.get("/api/v1/priorities")).json()["weights"]
+    last, first = rows
+    assert {last["actor"], first["actor"]} == {"operator-key", "admin-key"}
+    assert first["new"] == last["old"]  # one after the other, never both from the same old state
+    assert list(now.values()) == pytest.approx(last["new"])  # the state is what the newest record says
