@@ -36,8 +36,11 @@ def _rules() -> list[dict[str, Any]]:
 
 
 @needs_promtool
-def test_promtool_check_config() -> None:
-    proc = _promtool("check", "config", "prometheus.yml")
+def test_promtool_check_config(tmp_path: Path) -> None:
+    # As deployed: the viewer key file prometheus.yml scrapes with sits beside it (promtool checks it exists).
+    conf = shutil.copytree(PROM, tmp_path / "prometheus")
+    (conf / "apo-viewer.key").write_text("a-viewer-key")
+    proc = _promtool("check", "config", "prometheus.yml", cwd=conf)
     assert proc.returncode == 0, proc.stdout + proc.stderr
 
 
@@ -61,6 +64,9 @@ def test_scrape_config_targets_the_service() -> None:
     assert job.get("metrics_path", "/metrics") == "/metrics"
     targets = [t for sc in job["static_configs"] for t in sc["targets"]]
     assert targets == ["apo-morl:8000"]  # the compose service name and the REST port
+    # /metrics needs a viewer key outside --dev; the key file is never committed.
+    assert job["authorization"] == {"type": "Bearer", "credentials_file": "apo-viewer.key"}
+    assert "prometheus/apo-viewer.key" in (DEPLOY / ".gitignore").read_text().split()
 
 
 def test_alert_rules_cover_the_required_conditions() -> None:
