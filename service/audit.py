@@ -65,7 +65,7 @@ class AuditUnavailableError(RuntimeError):
 @dataclass(frozen=True)
 class AuditRecord:
     id: int
-    ts: str  # ISO 8601, UTC
+    ts: str  # ISO 8601, UTC, milliseconds
     actor: str
     role: str
     interface: str
@@ -90,8 +90,8 @@ class Verification:
 
 
 def iso_utc(ts: float) -> str:
-    """Unix seconds as ISO 8601 UTC with microseconds, e.g. 2026-12-17T11:28:27.123456Z."""
-    return datetime.fromtimestamp(ts, UTC).isoformat(timespec="microseconds").replace("+00:00", "Z")
+    """Unix seconds as ISO 8601 UTC in milliseconds, e.g. 2026-12-17T11:28:27.123Z (JavaScript's own form)."""
+    return datetime.fromtimestamp(ts, UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
 
 
 def canonical(row: tuple[Any, ...]) -> bytes:

@@ -163,7 +163,7 @@ def test_a_log_from_before_the_chain_is_migrated_and_verifies(tmp_path: Path) ->
     result = verify(db_path)
     assert result.ok and result.rows == 4
     assert [r.id for r in records] == [4, 3, 2, 1]
-    assert records[-1].ts == "2023-11-14T22:13:20.000000Z"  # ISO 8601 UTC
+    assert records[-1].ts == "2023-11-14T22:13:20.000Z"  # ISO 8601 UTC
 
 
 def test_the_api_gives_iso_8601_utc_timestamps(written: Written) -> None:
