@@ -338,3 +338,41 @@ async def test_interleaved_changes_each_get_their_own_result_and_attribution(app
     assert {last["actor"], first["actor"]} == {"operator-key", "admin-key"}
     assert first["new"] == last["old"]  # one after the other, never both from the same old state
     assert list(now.values()) == pytest.approx(last["new"])  # the state is what the newest record says
+
+
+async def test_an_estop_does_not_wait_for_a_hung_audit_disk(app: InProcess) -> None:
+    """A record that takes longer than HALT_AUDIT_TIMEOUT: the answer comes first and says it is unconfirmed."""
+    from service.runtime import HALT_AUDIT_TIMEOUT
+
+    async with app.client("operator") as c:
+        for step in ("reset", "start"):
+            assert (await c.post(f"/api/v1/control/{step}")).status_code == 200
+    original = app.disk.execute
+
+    def hung(sql: str, *args: Any) -> sqlite3.Cursor:
+        if sql.startswith("INSERT"):
+            time.sleep(HALT_AUDIT_TIMEOUT + 3.0)
+        return original(sql, *args)
+
+    app.disk.execute = hung  # type: ignore[method-assign]
+    try:
+        async with app.client("operator") as c:
+            t0 = time.monotonic()
+            r = await c.post("/api/v1/control/estop")
+            waited = time.monotonic() - t0
+            assert app.runtime.state == "estop"  # at once, not after the record
+    finally:
+        app.disk.execute = original  # type: ignore[method-assign]
+    assert r.status_code == 200 and r.json()["state"] == "estop", r.text
+    assert r.json()["audit_error"] == (
+        f"the audit record was not confirmed within {HALT_AUDIT_TIMEOUT:g} s; "
+        "the emergency stop took effect but is not in the audit log"
+    )
+    assert waited < HALT_AUDIT_TIMEOUT + 3.0  # it did not wait for the disk
+    for _ in range(100):  # the record lands once the disk answers
+        if not app.runtime._tasks:
+            break
+        await asyncio.sleep(0.1)
+    async with app.client("viewer") as c:
+        last = (await c.get("/api/v1/audit", params={"limit": 1})).json()["records"][0]
+    assert last["action"] == "estop" and last["new"] == "estop"

@@ -181,3 +181,14 @@ def test_verify_names_a_missing_log(tmp_path: Path) -> None:
         f"error: no audit log at {tmp_path / 'audit.db'}",
         "hint: pass the service's --data-dir (APO_DATA_DIR)",
     ]
+
+
+def test_verify_reads_a_log_the_service_has_open(tmp_path: Path) -> None:
+    log = AuditLog(tmp_path / "audit.db")
+    try:
+        for i in range(3):
+            log.record_sync("operator-key", "operator", "rest", "priorities", [i], [i + 1])
+        r = run_verify(tmp_path)
+    finally:
+        log.close()
+    assert r.returncode == 0 and r.stdout.startswith("OK: 3 rows, chain intact"), r.stdout + r.stderr
