@@ -20,6 +20,7 @@ from service.metrics import Metrics
 from service.opcua_server import OpcUaServer
 from service.runtime import SYSTEM, Runtime
 from service.settings import Settings
+from service.throttle import FailureThrottle
 from sim_client.cell import Cell
 from sim_client.config import CellConfig
 from sim_client.layout import layouts_dict
@@ -79,6 +80,9 @@ def create_app(settings: Settings, store: PolicyStore | None = None) -> FastAPI:
         opcua = OpcUaServer(runtime, settings)
         app.state.runtime = runtime
         app.state.api_keys = settings.api_keys()
+        app.state.key_throttle = FailureThrottle(
+            settings.auth_max_failures, settings.auth_window_s, settings.auth_lockout_s, settings.auth_lockout_max_s
+        )
         app.state.opcua = opcua
         await audit.record(
             SYSTEM.name, SYSTEM.role, SYSTEM.interface, "startup", None, archive.archive_id, detail=f"archive {path}"

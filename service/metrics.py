@@ -50,6 +50,8 @@ class Metrics:
         self.protective_stop = Gauge("apo_protective_stop", "1 during a protective stop", registry=r)
         self.estop = Gauge("apo_estop", "1 while the emergency stop is latched", registry=r)
         self.archive_version = Gauge("apo_archive_version", "loaded archive version counter", registry=r)
+        self.opcua_sessions = Gauge("apo_opcua_sessions", "OPC UA sessions open", registry=r)
+        self.opcua_subscriptions = Gauge("apo_opcua_subscriptions", "OPC UA subscriptions", registry=r)
         self.active_entry = Gauge("apo_active_entry_info", "the active archive entry", ["entry", "archive"], registry=r)
         self.kpi = {
             "throughput_ppm": Gauge("apo_kpi_throughput_ppm", "correct placements per minute", registry=r),

@@ -9,8 +9,10 @@ Address space (namespace `urn:apo-morl:sorting-cell`):
 
 Security: Basic256Sha256 Sign and SignAndEncrypt with username/password users,
 each with a role (viewer reads; operator also writes priorities and context and
-calls methods; admin has everything). The None endpoint and anonymous access
-exist only in --dev. Writes to the optimiser's variables pass a gate that checks
+calls methods; admin has everything). Outside --dev, sessions need a channel of
+at least Sign and a trusted client certificate, writes and calls need
+SignAndEncrypt, and failed logins are throttled (service/opcua_security.py).
+The None endpoint and anonymous access exist only in --dev. Writes to the optimiser's variables pass a gate that checks
 the role and the value and answers with the proper status code, leaving the
 state unchanged on refusal. Requested publishing intervals are clamped to at
 least one control period (50 ms). Per-tick values are written with the fast path.
@@ -29,6 +31,7 @@ from typing import Any
 
 from asyncua import Server, ua
 from asyncua.common.node import Node
+from asyncua.common.utils import ServiceError
 from asyncua.crypto import cert_gen
 from asyncua.crypto.permission_rules import ADMIN_TYPES, PermissionRuleset, User, UserRole
 from asyncua.server.internal_session import InternalSession
@@ -36,8 +39,10 @@ from asyncua.server.user_managers import UserManager
 from cryptography.x509.oid import ExtendedKeyUsageOID
 
 from policy_store import ArchiveError, ProductionContext
+from service.opcua_security import GUARD_ATTR, SessionGuard, TrustList, current_channel
 from service.runtime import Actor, InputError, Runtime, TickSnapshot
 from service.settings import OpcUaUser, Role, Settings
+from service.throttle import FailureThrottle
 from sim_client.layout import OBJECTIVES
 
 log = logging.getLogger(__name__)
@@ -118,6 +123,10 @@ class RoleUserManager(UserManager):
         u = self.users.get(username)
         if u is None or not hmac.compare_digest(u.password.encode(), (password or "").encode()):
             log.warning("OPC UA login refused for %r", username)
+            ch = current_channel.get()
+            if ch is not None:  # for the audit row the session guard writes
+                ch.username = username
+                ch.refusal = f"unknown user {username!r}" if u is None else f"wrong password for {username!r}"
             return None
         return User(role=UserRole.Admin if u.role == "admin" else UserRole.User, name=username)
 
@@ -144,6 +153,13 @@ class RoleRules(PermissionRuleset):
         ok = self._allowed(self.role(user), action_type_id)
         if not ok and self.on_refuse is not None:
             self.on_refuse()
+        if ok and not self.dev and (action_type_id in _ADMIN or action_type_id in (_WRITE, _CALL)):
+            # A Sign-only channel shows its content to the network: changes need SignAndEncrypt.
+            ch = current_channel.get()
+            if ch is None or ch.mode != ua.MessageSecurityMode.SignAndEncrypt:
+                if self.on_refuse is not None:
+                    self.on_refuse()
+                raise ServiceError(ua.StatusCodes.BadSecurityModeInsufficient)
         return ok
 
     @staticmethod
@@ -186,10 +202,8 @@ CONTEXT_FIELDS: dict[str, tuple[str, ua.VariantType, Any]] = {
 }
 
 
-#: The longest session timeout granted, ms. A vanished client's session (and its
-#: subscriptions) lives this long; asyncua's clients ask for an hour, which is too long
-#: on a plant network (issue 13 bounds it further), so they are granted 10 minutes.
-SESSION_TIMEOUT_MS = 600_000
+#: The shortest session timeout granted, ms (asyncua's default floor).
+MIN_SESSION_TIMEOUT_MS = 5_000
 
 
 class OpcUaServer:
@@ -206,6 +220,10 @@ class OpcUaServer:
         self._queue: asyncio.Queue[TickSnapshot] = asyncio.Queue(maxsize=1)
         self._pump: asyncio.Task[None] | None = None
         self.endpoint = f"opc.tcp://{settings.opcua_host}:{settings.opcua_port}{ENDPOINT_PATH}"
+        self.trust = TrustList(settings.data_dir / "pki")
+        self.throttle = FailureThrottle(
+            settings.auth_max_failures, settings.auth_window_s, settings.auth_lockout_s, settings.auth_lockout_max_s
+        )
 
     async def start(self) -> None:
         s = self.server
@@ -223,8 +241,22 @@ class OpcUaServer:
         s.set_identity_tokens(tokens)
         # asyncua's clients (uaread, uawrite, Client) ask for 1 h and warn when granted less;
         # the README's examples ask for what is granted (Client) or log errors only (the CLI).
-        s.iserver.max_session_timeout_ms = SESSION_TIMEOUT_MS
+        # A vanished client's session and its subscriptions close this long after its last request.
+        s.iserver.max_session_timeout_ms = self.settings.opcua_session_timeout_s * 1000
+        s.iserver.min_session_timeout_ms = min(MIN_SESSION_TIMEOUT_MS, s.iserver.max_session_timeout_ms)
         await self._certificates()
+        if not self.settings.dev:
+            guard = SessionGuard(
+                self.trust,
+                self.throttle,
+                self.runtime.audit.record,
+                self.rules.role,
+                lambda: self.runtime.reject("opcua"),
+            )
+            setattr(s.iserver, GUARD_ATTR, guard)
+            s.set_certificate_validator(guard.validate_certificate)
+        self.runtime.metrics.opcua_sessions.set_function(lambda: len(s.iserver._external_sessions))
+        self.runtime.metrics.opcua_subscriptions.set_function(lambda: len(s.iserver.subscription_service.subscriptions))
         self.ns = await s.register_namespace(NAMESPACE_URI)
         await self._build()
         self._gate_writes()
@@ -247,8 +279,8 @@ class OpcUaServer:
 
     async def _certificates(self) -> None:
         """A server certificate generated on first start and kept in the data directory."""
-        pki = self.settings.data_dir / "pki"
-        pki.mkdir(parents=True, exist_ok=True)
+        self.trust.ensure()  # 0700: the private key is never readable by others, even while written
+        pki = self.trust.pki
         key, cert = pki / "server_key.pem", pki / "server_cert.der"
         host = self.settings.opcua_hostname or socket.gethostname()
         await cert_gen.setup_self_signed_certificate(
@@ -259,6 +291,7 @@ class OpcUaServer:
             [ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH],
             {"countryName": "DE", "organizationName": "APO-MORL", "commonName": f"apo-morl@{host}"},
         )
+        key.chmod(0o600)  # asyncua writes it 0644
         await self.server.load_certificate(str(cert))
         await self.server.load_private_key(str(key))
 
@@ -493,7 +526,15 @@ class OpcUaServer:
         async def clamped(
             params: ua.CreateSubscriptionParameters, *args: Any, **kwargs: Any
         ) -> ua.CreateSubscriptionResult:
-            params.RequestedPublishingInterval = max(MIN_PUBLISHING_MS, params.RequestedPublishingInterval or 0.0)
+            interval = params.RequestedPublishingInterval = max(
+                MIN_PUBLISHING_MS, params.RequestedPublishingInterval or 0.0
+            )
+            # A subscription nobody publishes for expires after lifetime count x interval: cap
+            # that at the session timeout, and keep-alive at a third of it (Part 4, 5.13.2).
+            cap = max(3, int(self.settings.opcua_session_timeout_s * 1000 // interval))
+            params.RequestedLifetimeCount = min(params.RequestedLifetimeCount or cap, cap)
+            keep_alive = max(1, params.RequestedLifetimeCount // 3)
+            params.RequestedMaxKeepAliveCount = min(params.RequestedMaxKeepAliveCount or keep_alive, keep_alive)
             return await original(params, *args, **kwargs)
 
         service.create_subscription = clamped  # type: ignore[method-assign]

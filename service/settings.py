@@ -8,6 +8,8 @@ from typing import Literal
 from pydantic import BaseModel, Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from service import credentials
+
 Role = Literal["viewer", "operator", "admin"]
 #: Keys and passwords that ship in examples; refused outside --dev.
 PLACEHOLDERS = frozenset(
@@ -24,6 +26,7 @@ PLACEHOLDERS = frozenset(
         "password",
     }
 )
+ROLES: tuple[Role, ...] = ("viewer", "operator", "admin")
 DEV_KEYS: dict[Role, str] = {"viewer": "dev-viewer", "operator": "dev-operator", "admin": "dev-admin"}
 
 
@@ -53,6 +56,7 @@ class Settings(BaseSettings):
     data_dir: Path = Path("data")
     """server certificate, audit database, uploaded archives."""
     api_key_viewer: str = ""
+    """bearer keys of the role, comma-separated; each the key or `sha256:<hex>` of it (docs/service.md#credentials)."""
     api_key_operator: str = ""
     api_key_admin: str = ""
     opcua_users: list[OpcUaUser] = []
@@ -66,21 +70,36 @@ class Settings(BaseSettings):
     log_level: str = "INFO"
     max_upload_mb: int = Field(100, gt=0)
 
+    # --- OPC UA sessions and failed logins (issue 13: security, credentials) ---
+    opcua_session_timeout_s: float = Field(60.0, ge=5.0, le=600.0)
+    """longest OPC UA session timeout granted, s: a vanished client's session and subscriptions
+    are closed this long after its last request."""
+    auth_max_failures: int = Field(5, ge=1)
+    """failed logins (REST key or OPC UA activation) from one client address before a lockout."""
+    auth_window_s: float = Field(300.0, gt=0.0)
+    """failures older than this, s, no longer count towards a lockout."""
+    auth_lockout_s: float = Field(30.0, gt=0.0)
+    """first lockout, s; each further one of the same client doubles, up to auth_lockout_max_s."""
+    auth_lockout_max_s: float = Field(900.0, gt=0.0)
+
     @field_validator("data_dir")
     @classmethod
     def _absolute(cls, v: Path) -> Path:
         return v.expanduser().resolve()
 
-    def api_keys(self) -> dict[str, Role]:
-        """Bearer key -> role; dev mode fills in the documented development keys."""
-        keys: dict[Role, str] = {
-            "viewer": self.api_key_viewer,
-            "operator": self.api_key_operator,
-            "admin": self.api_key_admin,
-        }
-        if self.dev:
-            keys = {role: key or DEV_KEYS[role] for role, key in keys.items()}
-        return {key: role for role, key in keys.items() if key}
+    def key_entries(self) -> list[tuple[str, Role]]:
+        """(settings entry, role) for every configured key; dev mode fills in the development keys."""
+        pairs: list[tuple[str, Role]] = []
+        for role in ROLES:
+            entries = credentials.split_keys(getattr(self, f"api_key_{role}"))
+            if self.dev and not entries:
+                entries = [DEV_KEYS[role]]
+            pairs += [(e, role) for e in entries]
+        return pairs
+
+    def api_keys(self) -> credentials.KeyRing:
+        """Bearer key digests and their roles."""
+        return credentials.KeyRing.from_entries(self.key_entries())
 
     def opcua_user_table(self) -> dict[str, OpcUaUser]:
         users = {u.username: u for u in self.opcua_users}
@@ -89,22 +108,35 @@ class Settings(BaseSettings):
         return users
 
     def check_secrets(self) -> None:
-        """Outside dev mode, refuse to run with missing or placeholder secrets."""
+        """Outside dev mode, refuse to run with missing, placeholder, weak or shared secrets."""
         if self.dev:
             return
         problems = []
-        for role in ("viewer", "operator", "admin"):
-            key = getattr(self, f"api_key_{role}")
-            if key in PLACEHOLDERS:
-                problems.append(f"APO_API_KEY_{role.upper()} is {'missing' if not key else 'a placeholder'}")
-        if len({self.api_key_viewer, self.api_key_operator, self.api_key_admin}) < 3:
-            problems.append("the three API keys must differ")
+        owner: dict[bytes, Role] = {}
+        for role in ROLES:
+            var = f"APO_API_KEY_{role.upper()}"
+            entries = credentials.split_keys(getattr(self, f"api_key_{role}"))
+            if not entries:
+                problems.append(f"{var} is missing")
+            for i, entry in enumerate(entries):
+                which = var if len(entries) == 1 else f"{var} (key {i + 1})"
+                if entry in PLACEHOLDERS:
+                    problems.append(f"{which} is a placeholder")
+                elif (why := credentials.entry_problem(entry)) is not None:
+                    problems.append(f"{which} {why}")
+                else:
+                    d = credentials.entry_digest(entry)
+                    if owner.setdefault(d, role) != role:
+                        problems.append(f"{which} is also a key of {owner[d]}: each role needs its own keys")
         if not self.opcua_users:
             problems.append("APO_OPCUA_USERS is empty (JSON list of {username, password, role})")
-        problems += [
-            f"OPC UA user {u.username!r} has a placeholder password"
-            for u in self.opcua_users
-            if u.password in PLACEHOLDERS
-        ]
+        for u in self.opcua_users:
+            if u.password in PLACEHOLDERS:
+                problems.append(f"OPC UA user {u.username!r} has a placeholder password")
+            elif len(u.password) < credentials.MIN_PASSWORD_LENGTH:
+                problems.append(
+                    f"OPC UA user {u.username!r} has a password of {len(u.password)} characters, "
+                    f"needs at least {credentials.MIN_PASSWORD_LENGTH}"
+                )
         if problems:
             raise ValueError("refusing to start outside --dev: " + "; ".join(problems))

@@ -1,7 +1,8 @@
-"""Request dependencies: the runtime, and bearer API keys mapped to roles."""
+"""Request dependencies: the runtime, and bearer API keys mapped to roles (throttled per client address)."""
 
 from __future__ import annotations
 
+import math
 from typing import Annotated
 
 from fastapi import Depends, HTTPException, Request, status
@@ -9,6 +10,7 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 from service.runtime import Actor, Runtime
 from service.settings import Role
+from service.throttle import FailureThrottle
 
 RANK: dict[Role, int] = {"viewer": 0, "operator": 1, "admin": 2}
 _bearer = HTTPBearer(auto_error=False, description="API key of a viewer, operator or admin")
@@ -21,26 +23,64 @@ def get_runtime(request: Request) -> Runtime:
     return runtime
 
 
-def _actor(request: Request, creds: HTTPAuthorizationCredentials | None) -> Actor:
+class KeyRefusedError(Exception):
+    """A presented key was not accepted: `status` 401 (unknown) or 429 (locked out for `retry_after` s)."""
+
+    def __init__(self, status_code: int, detail: str, retry_after: int = 0) -> None:
+        super().__init__(detail)
+        self.status_code = status_code
+        self.detail = detail
+        self.retry_after = retry_after
+
+
+async def authenticate(state: object, key: str, client: str, interface: str) -> Role:
+    """The role of `key` presented by `client`, or KeyRefusedError; failures are counted, audited and throttled.
+
+    A locked-out client is refused before its key is looked at, so a guess gets the same answer
+    whether or not it was right.
+    """
+    runtime: Runtime = state.runtime  # type: ignore[attr-defined]
+    throttle: FailureThrottle = state.key_throttle  # type: ignore[attr-defined]
+    wait = throttle.retry_after(client)
+    if wait > 0:
+        runtime.reject(interface)  # type: ignore[arg-type]
+        secs = math.ceil(wait)
+        if throttle.first_refusal(client):  # one row per lockout, not one per attempt
+            why = f"client {client} locked out for {secs} s more; further attempts until then get no row"
+            await runtime.audit.record(client, "none", interface, "login_throttled", detail=why)
+        raise KeyRefusedError(429, f"too many unknown API keys from {client}: try again in {secs} s", secs)
+    role: Role | None = state.api_keys.get(key)  # type: ignore[attr-defined]
+    if role is None:
+        runtime.reject(interface)  # type: ignore[arg-type]
+        lock = throttle.failure(client)
+        why = f"unknown API key from {client}" + (f"; locked out for {lock:g} s" if lock else "")
+        await runtime.audit.record(client, "none", interface, "login_failed", detail=why)
+        raise KeyRefusedError(401, "unknown API key")
+    return role
+
+
+async def _actor(request: Request, creds: HTTPAuthorizationCredentials | None) -> Actor:
     if creds is None or not creds.credentials:
         raise HTTPException(
             status.HTTP_401_UNAUTHORIZED,
             "missing bearer API key (Authorization: Bearer <key>)",
             headers={"WWW-Authenticate": "Bearer"},
         )
-    role = request.app.state.api_keys.get(creds.credentials)
-    if role is None:
-        request.app.state.runtime.reject("rest")
-        raise HTTPException(status.HTTP_401_UNAUTHORIZED, "unknown API key", headers={"WWW-Authenticate": "Bearer"})
     interface = "ui" if request.headers.get("x-apo-client") == "ui" else "rest"
+    client = request.client.host if request.client is not None else "unknown"
+    try:
+        role = await authenticate(request.app.state, creds.credentials, client, interface)
+    except KeyRefusedError as exc:
+        headers = {"Retry-After": str(exc.retry_after)} if exc.retry_after else {"WWW-Authenticate": "Bearer"}
+        raise HTTPException(exc.status_code, exc.detail, headers=headers) from None
     return Actor(f"{role}-key", role, interface)  # type: ignore[arg-type]
 
 
 def require(role: Role):  # type: ignore[no-untyped-def]
     """A dependency admitting `role` and every role above it."""
 
-    def dep(request: Request, creds: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]) -> Actor:
-        actor = _actor(request, creds)
+    async def dep(request: Request, creds: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]) -> Actor:
+        actor = await _actor(request, creds)
         if RANK[actor.role] < RANK[role]:
             request.app.state.runtime.reject(actor.interface)
             raise HTTPException(status.HTTP_403_FORBIDDEN, f"{actor.role} may not do this: requires {role}")

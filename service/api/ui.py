@@ -27,7 +27,7 @@ from fastapi.responses import FileResponse, HTMLResponse
 from prometheus_client import Gauge
 from pydantic import BaseModel
 
-from service.api.deps import Viewer
+from service.api.deps import KeyRefusedError, Viewer, authenticate
 from service.render import CellRenderService, Frame
 from service.runtime import Runtime, TickSnapshot
 
@@ -264,12 +264,18 @@ async def _authenticate(ws: WebSocket, runtime: Runtime) -> dict[str, Any] | Non
     except (TimeoutError, KeyError):
         msg = None
     key = msg.get("key") if msg is not None else None
-    role = ws.app.state.api_keys.get(key) if isinstance(key, str) and key else None
-    if msg is None or role is None:
+    role: str | None = None
+    code, detail = 401, "unknown API key" if msg is not None else 'the first message must be {"key": "<API key>"}'
+    if isinstance(key, str) and key:
+        try:  # counted, audited and throttled like a REST key (it counts the refusal too)
+            role = await authenticate(ws.app.state, key, ws.client.host if ws.client else "unknown", "ui")
+        except KeyRefusedError as exc:
+            code, detail = exc.status_code, exc.detail
+    else:
         runtime.reject("ui")
-        detail = "unknown API key" if msg is not None else 'the first message must be {"key": "<API key>"}'
+    if role is None:
         with contextlib.suppress(WebSocketDisconnect, RuntimeError, OSError):  # it may have gone already
-            await ws.send_json({"type": "error", "status": 401, "detail": detail})
+            await ws.send_json({"type": "error", "status": code, "detail": detail})
             await ws.close(CLOSE_UNAUTHORIZED, detail)
         return None
     await ws.send_json({"type": "hello", "role": role, "stream_hz": STREAM_HZ})

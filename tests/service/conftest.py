@@ -21,8 +21,13 @@ from policy_store.synthetic import build_archive
 from sim_client.config import CellConfig
 from sim_client.layout import layouts_dict
 
-KEYS = {"viewer": "test-viewer-key-1", "operator": "test-operator-key-2", "admin": "test-admin-key-3"}
-PASSWORDS = {"viewer": "viewer-pw-1", "operator": "operator-pw-2", "admin": "admin-pw-3"}
+#: Keys and passwords strong enough for the start-up checks outside --dev (docs/service.md#credentials).
+KEYS = {
+    "viewer": "test-viewer-Qm7xK2pL9vR4tW8z",
+    "operator": "test-operator-Hn3bY6cJ1dF5gS0a",
+    "admin": "test-admin-Ue4iO7wE2rT9yP3q",
+}
+PASSWORDS = {"viewer": "viewer-pass-word-1", "operator": "operator-pass-word-2", "admin": "admin-pass-word-3"}
 #: Seconds for a service to become ready; raise it on a machine that is busy with other work.
 START_TIMEOUT = float(os.environ.get("APO_TEST_START_TIMEOUT", "90"))
 
@@ -124,6 +129,12 @@ class Service:
 
     def password(self, role: str) -> str:
         return "dev-password" if self.dev else PASSWORDS[role]
+
+    def trust(self, cert: Path) -> None:
+        """Put a client certificate in the service's OPC UA trust list (what `apo-morl certs promote` does)."""
+        from service.opcua_security import TrustList
+
+        TrustList(self.data_dir / "pki").promote(str(cert))
 
     def log(self) -> str:
         return self.log_path.read_text(errors="replace")

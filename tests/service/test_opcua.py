@@ -43,6 +43,7 @@ async def connect(
 ) -> AsyncIterator[Client]:
     client = Client(svc.endpoint, timeout=10)
     if cert is not None:
+        svc.trust(cert[0])
         client.application_uri = CLIENT_URI
         await client.set_security_string(f"Basic256Sha256,{mode},{cert[0]},{cert[1]}")
     if role is not None:
