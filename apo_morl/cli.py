@@ -11,6 +11,7 @@ import typer
 
 from policy_store import cli as store_cli
 from service import cli as service_cli
+from service import security_cli
 from sim_client.cli import app as sim_app
 from training import cli as training_cli
 
@@ -31,6 +32,8 @@ bench_app = typer.Typer(no_args_is_help=True, help="Benchmarks that print number
 bench_app.command("store")(store_cli.store)
 bench_app.command("latency")(service_cli.latency)
 app.add_typer(bench_app, name="bench")
+app.add_typer(security_cli.certs, name="certs")
+app.add_typer(security_cli.keys, name="keys")
 
 
 def main() -> None:
