@@ -1,0 +1,162 @@
+"""Credentials outside --dev: hashed keys, two keys per role for rotation, strength rules, and the REST throttle.
+
+The REST tests run against the real service process; the key and throttle rules also
+have unit tests with a fake clock.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import httpx
+import pytest
+
+from service.credentials import KeyRing, entry_problem, hashed_form, key_problem, new_key
+from service.throttle import MAX_CLIENTS, FailureThrottle
+from tests.service.conftest import KEYS, Service, start_service
+from tests.service.test_startup import assert_refused, ports, serve
+
+OLD_OPERATOR = KEYS["operator"]
+NEW_OPERATOR = new_key()
+LOCKOUT_S = 3.0
+
+
+# --- unit: keys -------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("key", "why"),
+    [
+        ("a", "is 1 hex digits, needs at least 32"),
+        ("x", "is 1 characters, needs at least 22"),
+        ("test-operator-key-2", "needs at least 22"),
+        ("0123456789abcdef0123456789abcde", "needs at least 32"),  # 31 hex digits: 124 bits
+        ("changeme-changeme-changeme", "distinct characters"),
+        ("xyxyxyxyxyxyxyxyxyxyxyxyxyxyxyxyxy", "distinct characters"),
+    ],
+)
+def test_weak_keys_are_named(key: str, why: str) -> None:
+    assert why in (key_problem(key) or "")
+
+
+def test_strong_keys_and_digests_pass() -> None:
+    assert key_problem(new_key()) is None
+    assert key_problem("0123456789abcdef0123456789abcdef") is None  # 32 hex digits, 128 bits
+    assert entry_problem(hashed_form("anything")) is None
+    assert "64 lower-case hex" in (entry_problem("sha256:abc") or "")
+
+
+def test_keyring_matches_plain_and_hashed_entries_only() -> None:
+    ring = KeyRing.from_entries([(hashed_form("k-one"), "viewer"), ("k-two", "operator")])
+    assert ring.get("k-one") == "viewer" and ring.get("k-two") == "operator"
+    assert ring.get(hashed_form("k-one")) is None  # the stored digest is not itself a key
+    assert ring.get("k-three") is None and ring.get("") is None
+
+
+# --- unit: the throttle -------------------------------------------------------------------
+class Clock:
+    def __init__(self) -> None:
+        self.t = 1000.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def test_throttle_locks_out_doubles_and_ages() -> None:
+    clock = Clock()
+    th = FailureThrottle(max_failures=3, window_s=60, lockout_s=10, max_lockout_s=25, clock=clock)
+    assert [th.failure("a") for _ in range(3)] == [0, 0, 10]
+    assert th.retry_after("a") == 10 and th.retry_after("b") == 0
+    assert th.first_refusal("a") and not th.first_refusal("a")
+    clock.t += 10
+    assert th.retry_after("a") == 0
+    assert [th.failure("a") for _ in range(3)] == [0, 0, 20]  # the second lockout doubles
+    clock.t += 20
+    assert [th.failure("a") for _ in range(3)] == [0, 0, 25]  # capped
+    clock.t += 25 + 61
+    assert [th.failure("a") for _ in range(3)] == [0, 0, 10]  # forgiven after a quiet spell
+    clock.t += 10
+    th.failure("a")
+    clock.t += 61  # the failure left the window
+    assert [th.failure("a") for _ in range(2)] == [0, 0]
+
+
+def test_throttle_memory_is_bounded() -> None:
+    clock = Clock()
+    th = FailureThrottle(max_failures=3, window_s=1, lockout_s=10, max_lockout_s=10, clock=clock)
+    for i in range(MAX_CLIENTS + 50):
+        th.failure(f"10.0.{i // 256}.{i % 256}")
+        clock.t += 0.01
+    assert len(th._clients) <= MAX_CLIENTS
+
+
+# --- start-up: weak secrets refused ----------------------------------------------------------
+@pytest.mark.parametrize(
+    ("env", "expected"),
+    [
+        ({"APO_API_KEY_OPERATOR": "a"}, ["APO_API_KEY_OPERATOR is 1 hex digits, needs at least 32"]),
+        ({"APO_API_KEY_VIEWER": "sha256:1234"}, ["APO_API_KEY_VIEWER", "64 lower-case hex"]),
+        ({"APO_API_KEY_ADMIN": f"{KEYS['admin']},{KEYS['viewer']}"}, ["also a key of viewer"]),
+        (
+            {"APO_OPCUA_USERS": '[{"username": "scada", "password": "1", "role": "operator"}]'},
+            ["'scada' has a password of 1 characters, needs at least 12"],
+        ),
+    ],
+)
+def test_weak_secrets_refused_at_startup(tmp_path: Path, env: dict[str, str], expected: list[str]) -> None:
+    r = serve(["--data-dir", str(tmp_path / "d"), *ports()], env=env)
+    assert_refused(r, 2, *expected)
+
+
+# --- REST against the real process -----------------------------------------------------------
+@pytest.fixture(scope="module")
+def svc(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Service]:
+    """Operator keys in rotation: the old one as its sha256 form, the new one in plain; a short lockout."""
+    env = {
+        "APO_API_KEY_OPERATOR": f"{hashed_form(OLD_OPERATOR)}, {NEW_OPERATOR}",
+        "APO_API_KEY_VIEWER": hashed_form(KEYS["viewer"]),
+        "APO_AUTH_MAX_FAILURES": "5",
+        "APO_AUTH_LOCKOUT_S": str(LOCKOUT_S),
+    }
+    service = start_service(tmp_path_factory.mktemp("creds"), None, extra_env=env)
+    yield service
+    service.stop()
+
+
+def get(svc: Service, key: str, path: str = "/api/v1/status") -> httpx.Response:
+    return httpx.get(svc.url + path, headers={"Authorization": f"Bearer {key}"}, timeout=10)
+
+
+def test_hashed_keys_and_both_rotation_keys_accepted(svc: Service) -> None:
+    assert get(svc, KEYS["viewer"]).status_code == 200  # configured only as its sha256 form
+    for key in (OLD_OPERATOR, NEW_OPERATOR):
+        r = httpx.put(
+            svc.url + "/api/v1/priorities",
+            headers={"Authorization": f"Bearer {key}"},
+            json={"weights": [0.3, 0.2, 0.2, 0.1, 0.1, 0.1]},
+            timeout=10,
+        )
+        assert r.status_code == 200, r.text
+    assert get(svc, hashed_form(KEYS["viewer"])).status_code == 401  # the digest is no key
+
+
+def test_wrong_keys_are_throttled_then_audited(svc: Service) -> None:
+    """Runs last in this module: it locks 127.0.0.1 out for LOCKOUT_S."""
+    codes = [get(svc, f"guess-{i}-{new_key()}").status_code for i in range(20)]
+    # The fifth unknown key from this address (earlier tests may have sent some) starts the lockout.
+    k = codes.count(401)
+    assert 1 <= k <= 5 and codes == [401] * k + [429] * (20 - k), codes
+    r = get(svc, KEYS["viewer"])  # the right key, from the locked-out address
+    assert r.status_code == 429
+    retry = int(r.headers["Retry-After"])
+    assert 0 < retry <= LOCKOUT_S
+    time.sleep(retry + 0.2)
+    assert get(svc, KEYS["viewer"]).status_code == 200  # the lockout ends
+    with svc.client("admin") as c:
+        failed = c.get("/api/v1/audit", params={"action": "login_failed"}).json()["records"]
+        throttled = c.get("/api/v1/audit", params={"action": "login_throttled"}).json()["records"]
+    assert len(failed) == 5 and all(r["interface"] == "rest" for r in failed)
+    assert all("unknown API key from 127.0.0.1" in r["detail"] for r in failed)
+    assert f"locked out for {LOCKOUT_S:g} s" in failed[0]["detail"]
+    assert len(throttled) == 1 and "127.0.0.1" in throttled[0]["detail"]
+    assert svc.metric("apo_rejected_inputs_total", 'interface="rest"') >= 21
