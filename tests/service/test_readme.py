@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import os
 import re
-import shutil
 import subprocess
 import sys
 from collections.abc import Iterator
@@ -87,21 +86,34 @@ def test_python_example_runs_as_written(svc: Service) -> None:
     assert list(weights.values()) == pytest.approx([0.4, 0.2, 0.1, 0.1, 0.1, 0.1])
 
 
-@pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl is missing")
 async def test_secure_client_with_the_readme_certificate(service: Service, tmp_path: Path) -> None:
-    """The README's openssl recipe gives a pair the secured (non-dev) endpoint accepts."""
+    """The README's `apo-morl certs` recipe, run as written, gives a pair the secured (non-dev) endpoint accepts."""
     from asyncua import Client
 
-    (recipe,) = [b for b in code_blocks(section("Change priorities over OPC UA")) if "openssl req" in b]
+    (recipe,) = [b for b in code_blocks(section("Change priorities over OPC UA")) if "apo-morl certs client" in b]
+    script = recipe.replace("source .venv/bin/activate", f"source {Path(sys.prefix)}/bin/activate")
+    script = script.replace("/var/lib/apo-morl", str(service.data_dir))
+    env = {"PATH": "/usr/bin:/bin", "HOME": os.environ.get("HOME", "/root"), "LANG": "C.UTF-8"}
+    if "PYTHONPATH" in os.environ:  # a checkout under test other than the venv's own
+        env["PYTHONPATH"] = os.environ["PYTHONPATH"]
     r = subprocess.run(
-        ["bash", "-euo", "pipefail", "-c", recipe], check=False, cwd=tmp_path, capture_output=True, text=True
+        ["bash", "-euo", "pipefail", "-c", script],
+        check=False,
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=max(120.0, START_TIMEOUT),
     )
     assert r.returncode == 0, r.stderr
+    assert (tmp_path / "scada" / "key.pem").stat().st_mode & 0o777 == 0o600
     client = Client(service.endpoint, timeout=10)
     client.application_uri = "urn:example:scada-client"
+    client.session_timeout = 60_000
     client.set_user("operator")
     client.set_password(service.password("operator"))
-    await client.set_security_string(f"Basic256Sha256,SignAndEncrypt,{tmp_path / 'cert.der'},{tmp_path / 'key.pem'}")
+    scada = tmp_path / "scada"
+    await client.set_security_string(f"Basic256Sha256,SignAndEncrypt,{scada / 'cert.der'},{scada / 'key.pem'}")
     async with client:
         ns = await client.get_namespace_index("urn:apo-morl:sorting-cell")
         pri = await client.nodes.objects.get_child([f"{ns}:Optimiser", f"{ns}:Priorities"])
