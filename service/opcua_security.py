@@ -313,8 +313,8 @@ class SessionGuard:
 
     async def after_activate(self, ch: Channel, processor: UaProcessor, error: Exception | None) -> None:
         if error is not None:
-            code = getattr(error, "code", ua.StatusCodes.BadUserAccessDenied)
-            why = ch.refusal or f"activation refused ({ua.StatusCode(code).name})"
+            code = int(getattr(error, "code", ua.StatusCodes.BadUserAccessDenied))
+            why = ch.refusal or f"activation refused ({ua.StatusCode(ua.UInt32(code)).name})"
             await self.refuse(ch, code, why)
         session = processor.session
         user = session.user if session is not None else None

@@ -9,9 +9,7 @@ from typing import Annotated
 
 import typer
 
-DataDir = Annotated[
-    Path, typer.Option(envvar="APO_DATA_DIR", help="the service's data directory (pki/ lives there)")
-]
+DataDir = Annotated[Path, typer.Option(envvar="APO_DATA_DIR", help="the service's data directory (pki/ lives there)")]
 
 certs = typer.Typer(no_args_is_help=True, help="OPC UA client certificates: the trust list and new client pairs.")
 keys = typer.Typer(no_args_is_help=True, help="API keys: new random keys and their sha256 form for the settings.")
