@@ -13,6 +13,7 @@ from pathlib import Path
 
 import pytest
 
+from service.credentials import hashed_form, new_key
 from tests.service.conftest import KEYS, PASSWORDS, START_TIMEOUT, free_port, make_archive
 
 REPO = Path(__file__).resolve().parents[2]
@@ -181,9 +182,9 @@ def test_env_file_is_read(tmp_path: Path, listening: int) -> None:
 
     filled = tmp_path / "apo-morl.env"
     text = example.read_text()
-    for i, role in enumerate(("VIEWER", "OPERATOR", "ADMIN")):
-        text = text.replace(f"APO_API_KEY_{role}=CHANGE_ME", f"APO_API_KEY_{role}=key-{i}-{role.lower()}")
-    filled.write_text(text.replace('"password":"CHANGE_ME"', '"password":"a-real-one"'))
+    for role in ("VIEWER", "OPERATOR", "ADMIN"):  # as the example says: the sha256 form of `apo-morl keys new`
+        text = text.replace(f"APO_API_KEY_{role}=CHANGE_ME", f"APO_API_KEY_{role}={hashed_form(new_key())}")
+    filled.write_text(text.replace('"password":"CHANGE_ME"', '"password":"a-real-one-of-16"'))
     # It gets past the secrets to the next check, the busy port.
     r = serve(["--env-file", str(filled), "--data-dir", str(tmp_path / "d"), *ports(http=listening)], unset)
     assert_refused(r, 3, "HTTP port", "already in use")
