@@ -6,6 +6,7 @@ have unit tests with a fake clock.
 
 from __future__ import annotations
 
+import json
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -140,6 +141,24 @@ def test_hashed_keys_and_both_rotation_keys_accepted(svc: Service) -> None:
     assert get(svc, hashed_form(KEYS["viewer"])).status_code == 401  # the digest is no key
 
 
+async def test_stream_socket_keys_are_counted_like_rest(svc: Service) -> None:
+    """The operator page's socket takes the same keys and counts a wrong one as a failed login."""
+    from websockets.asyncio.client import connect
+
+    url = svc.url.replace("http", "ws", 1) + "/api/v1/stream"
+    async with connect(url) as ws:
+        await ws.send(json.dumps({"key": f"wrong-{new_key()}"}))
+        msg = json.loads(await ws.recv())
+    assert msg["type"] == "error" and msg["status"] == 401
+    async with connect(url) as ws:
+        await ws.send(json.dumps({"key": KEYS["viewer"]}))  # configured as its sha256 form
+        msg = json.loads(await ws.recv())
+    assert msg["type"] == "hello" and msg["role"] == "viewer"
+    with svc.client("admin") as c:
+        rows = c.get("/api/v1/audit", params={"action": "login_failed"}).json()["records"]
+    assert any(r["interface"] == "ui" for r in rows), rows
+
+
 def test_wrong_keys_are_throttled_then_audited(svc: Service) -> None:
     """Runs last in this module: it locks 127.0.0.1 out for LOCKOUT_S."""
     codes = [get(svc, f"guess-{i}-{new_key()}").status_code for i in range(20)]
@@ -155,7 +174,7 @@ def test_wrong_keys_are_throttled_then_audited(svc: Service) -> None:
     with svc.client("admin") as c:
         failed = c.get("/api/v1/audit", params={"action": "login_failed"}).json()["records"]
         throttled = c.get("/api/v1/audit", params={"action": "login_throttled"}).json()["records"]
-    assert len(failed) == 5 and all(r["interface"] == "rest" for r in failed)
+    assert len(failed) == 5 and {r["interface"] for r in failed} <= {"rest", "ui"}
     assert all("unknown API key from 127.0.0.1" in r["detail"] for r in failed)
     assert f"locked out for {LOCKOUT_S:g} s" in failed[0]["detail"]
     assert len(throttled) == 1 and "127.0.0.1" in throttled[0]["detail"]
