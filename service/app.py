@@ -16,6 +16,7 @@ from policy_store import PolicyStore
 from service.api.routes import api, health
 from service.api.ui import ui
 from service.audit import AuditLog
+from service.credentials import KeySource
 from service.metrics import Metrics
 from service.opcua_server import OpcUaServer
 from service.runtime import SYSTEM, Runtime
@@ -79,7 +80,7 @@ def create_app(settings: Settings, store: PolicyStore | None = None) -> FastAPI:
         runtime = Runtime(settings, policies, audit, metrics, Cell(cell_config))
         opcua = OpcUaServer(runtime, settings)
         app.state.runtime = runtime
-        app.state.api_keys = settings.api_keys()
+        app.state.key_source = KeySource(settings.load_keys, settings.api_keys_file)
         app.state.key_throttle = FailureThrottle(
             settings.auth_max_failures, settings.auth_window_s, settings.auth_lockout_s, settings.auth_lockout_max_s
         )

@@ -81,25 +81,47 @@ class Settings(BaseSettings):
     auth_lockout_s: float = Field(30.0, gt=0.0)
     """first lockout, s; each further one of the same client doubles, up to auth_lockout_max_s."""
     auth_lockout_max_s: float = Field(900.0, gt=0.0)
+    api_keys_file: Path | None = None
+    """further API keys, one `ROLE KEY` line each (KEY plain or sha256:...); reread when it
+    changes, so a key rotates without a restart."""
 
     @field_validator("data_dir")
     @classmethod
     def _absolute(cls, v: Path) -> Path:
         return v.expanduser().resolve()
 
-    def key_entries(self) -> list[tuple[str, Role]]:
-        """(settings entry, role) for every configured key; dev mode fills in the development keys."""
-        pairs: list[tuple[str, Role]] = []
+    def key_entries(self) -> tuple[list[credentials.KeyEntry], list[str]]:
+        """Every configured key, from the variables and the keys file, and what is wrong with the file.
+
+        Dev mode fills in the development key of a role that has none.
+        """
+        entries: list[credentials.KeyEntry] = []
         for role in ROLES:
-            entries = credentials.split_keys(getattr(self, f"api_key_{role}"))
-            if self.dev and not entries:
-                entries = [DEV_KEYS[role]]
-            pairs += [(e, role) for e in entries]
-        return pairs
+            var = f"APO_API_KEY_{role.upper()}"
+            keys = credentials.split_keys(getattr(self, f"api_key_{role}"))
+            entries += [
+                credentials.KeyEntry(var if len(keys) == 1 else f"{var} (key {i + 1})", k, role)
+                for i, k in enumerate(keys)
+            ]
+        problems: list[str] = []
+        if self.api_keys_file is not None:
+            more, problems = credentials.read_keys_file(self.api_keys_file, ROLES)
+            entries += more
+        if self.dev:
+            have = {e.role for e in entries}
+            entries += [credentials.KeyEntry("dev", DEV_KEYS[r], r) for r in ROLES if r not in have]
+        return entries, problems
+
+    def load_keys(self) -> tuple[credentials.KeyRing, list[str]]:
+        """The key ring and, outside dev mode, every problem with the keys (start-up and reloads)."""
+        entries, problems = self.key_entries()
+        if not self.dev:
+            problems += credentials.entries_problems(entries, ROLES, PLACEHOLDERS)
+        return credentials.KeyRing.from_entries((e.entry, e.role) for e in entries), problems
 
     def api_keys(self) -> credentials.KeyRing:
         """Bearer key digests and their roles."""
-        return credentials.KeyRing.from_entries(self.key_entries())
+        return self.load_keys()[0]
 
     def opcua_user_table(self) -> dict[str, OpcUaUser]:
         users = {u.username: u for u in self.opcua_users}
@@ -111,23 +133,7 @@ class Settings(BaseSettings):
         """Outside dev mode, refuse to run with missing, placeholder, weak or shared secrets."""
         if self.dev:
             return
-        problems = []
-        owner: dict[bytes, Role] = {}
-        for role in ROLES:
-            var = f"APO_API_KEY_{role.upper()}"
-            entries = credentials.split_keys(getattr(self, f"api_key_{role}"))
-            if not entries:
-                problems.append(f"{var} is missing")
-            for i, entry in enumerate(entries):
-                which = var if len(entries) == 1 else f"{var} (key {i + 1})"
-                if entry in PLACEHOLDERS:
-                    problems.append(f"{which} is a placeholder")
-                elif (why := credentials.entry_problem(entry)) is not None:
-                    problems.append(f"{which} {why}")
-                else:
-                    d = credentials.entry_digest(entry)
-                    if owner.setdefault(d, role) != role:
-                        problems.append(f"{which} is also a key of {owner[d]}: each role needs its own keys")
+        problems = self.load_keys()[1]
         if not self.opcua_users:
             problems.append("APO_OPCUA_USERS is empty (JSON list of {username, password, role})")
         for u in self.opcua_users:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import math
 from typing import Annotated
 
@@ -12,6 +13,7 @@ from service.runtime import Actor, Runtime
 from service.settings import Role
 from service.throttle import FailureThrottle
 
+log = logging.getLogger(__name__)
 RANK: dict[Role, int] = {"viewer": 0, "operator": 1, "admin": 2}
 _bearer = HTTPBearer(auto_error=False, description="API key of a viewer, operator or admin")
 
@@ -49,7 +51,11 @@ async def authenticate(state: object, key: str, client: str, interface: str) -> 
             why = f"client {client} locked out for {secs} s more; further attempts until then get no row"
             await runtime.audit.record(client, "none", interface, "login_throttled", detail=why)
         raise KeyRefusedError(429, f"too many unknown API keys from {client}: try again in {secs} s", secs)
-    role: Role | None = state.api_keys.get(key)  # type: ignore[attr-defined]
+    ring, note = state.key_source.current()  # type: ignore[attr-defined]
+    if note is not None:
+        log.warning("%s", note)
+        await runtime.audit.record("system", "admin", "system", "api_keys", detail=note)
+    role: Role | None = ring.get(key)
     if role is None:
         runtime.reject(interface)  # type: ignore[arg-type]
         lock = throttle.failure(client)

@@ -21,7 +21,9 @@ from tests.service.test_startup import assert_refused, ports, serve
 
 OLD_OPERATOR = KEYS["operator"]
 NEW_OPERATOR = new_key()
+FILE_ADMIN = new_key()
 LOCKOUT_S = 3.0
+MAX_FAILURES = 8
 
 
 # --- unit: keys -------------------------------------------------------------------------
@@ -109,17 +111,33 @@ def test_weak_secrets_refused_at_startup(tmp_path: Path, env: dict[str, str], ex
     assert_refused(r, 2, *expected)
 
 
+def test_bad_keys_file_refused_at_startup(tmp_path: Path) -> None:
+    keys = tmp_path / "api-keys"
+    keys.write_text(f"operator {hashed_form(new_key())}\nroot {new_key()}\nviewer short\n")
+    r = serve(["--data-dir", str(tmp_path / "d"), *ports()], env={"APO_API_KEYS_FILE": str(keys)})
+    assert_refused(r, 2, f"{keys} line 2 is not `ROLE KEY`", f"{keys} line 3 is 5 characters, needs at least 22")
+
+
 # --- REST against the real process -----------------------------------------------------------
 @pytest.fixture(scope="module")
-def svc(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Service]:
-    """Operator keys in rotation: the old one as its sha256 form, the new one in plain; a short lockout."""
+def keys_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("keys") / "api-keys"
+    path.write_text(f"# role key\nadmin {hashed_form(FILE_ADMIN)}\n")
+    return path
+
+
+@pytest.fixture(scope="module")
+def svc(tmp_path_factory: pytest.TempPathFactory, keys_file: Path) -> Iterator[Service]:
+    """Operator keys in rotation (the old one as its sha256 form, the new one plain), a keys file, a short lockout."""
+    tmp = tmp_path_factory.mktemp("creds")
     env = {
         "APO_API_KEY_OPERATOR": f"{hashed_form(OLD_OPERATOR)}, {NEW_OPERATOR}",
         "APO_API_KEY_VIEWER": hashed_form(KEYS["viewer"]),
-        "APO_AUTH_MAX_FAILURES": "5",
+        "APO_API_KEYS_FILE": str(keys_file),
+        "APO_AUTH_MAX_FAILURES": str(MAX_FAILURES),
         "APO_AUTH_LOCKOUT_S": str(LOCKOUT_S),
     }
-    service = start_service(tmp_path_factory.mktemp("creds"), None, extra_env=env)
+    service = start_service(tmp, None, extra_env=env)
     yield service
     service.stop()
 
@@ -159,12 +177,44 @@ async def test_stream_socket_keys_are_counted_like_rest(svc: Service) -> None:
     assert any(r["interface"] == "ui" for r in rows), rows
 
 
+def key_notes(svc: Service) -> list[str]:
+    with svc.client("admin") as c:
+        return [r["detail"] for r in c.get("/api/v1/audit", params={"action": "api_keys"}).json()["records"]]
+
+
+def wait_note(svc: Service, text: str, count: int, timeout: float = 15.0) -> None:
+    """Until `count` audit notes contain `text` (each request makes the service look at the file, once a second)."""
+    deadline = time.monotonic() + timeout
+    while sum(text in n for n in key_notes(svc)) < count:
+        assert time.monotonic() < deadline, key_notes(svc)
+        time.sleep(0.3)
+
+
+def test_keys_file_rotates_without_a_restart(svc: Service, keys_file: Path) -> None:
+    newer = new_key()
+    assert get(svc, FILE_ADMIN).status_code == 200
+    pid = svc.proc.pid
+    keys_file.write_text(f"admin {hashed_form(FILE_ADMIN)}\nadmin {hashed_form(newer)}\n")
+    wait_note(svc, "keys reloaded", 1)
+    assert get(svc, newer).status_code == 200  # the new key works, the old still does
+    assert get(svc, FILE_ADMIN).status_code == 200
+    keys_file.write_text("admin not-a-strong-key\n")  # a broken edit: refused, the old keys stay
+    wait_note(svc, "not applied", 1)
+    assert any("line 1" in n and "needs at least" in n for n in key_notes(svc))
+    assert get(svc, newer).status_code == 200 and get(svc, FILE_ADMIN).status_code == 200
+    keys_file.write_text(f"admin {hashed_form(newer)}\n")  # the old key retired
+    wait_note(svc, "keys reloaded", 2)
+    assert get(svc, newer).status_code == 200
+    assert get(svc, FILE_ADMIN).status_code == 401
+    assert svc.proc.pid == pid and svc.proc.poll() is None  # no restart
+
+
 def test_wrong_keys_are_throttled_then_audited(svc: Service) -> None:
     """Runs last in this module: it locks 127.0.0.1 out for LOCKOUT_S."""
     codes = [get(svc, f"guess-{i}-{new_key()}").status_code for i in range(20)]
-    # The fifth unknown key from this address (earlier tests may have sent some) starts the lockout.
+    # The MAX_FAILURES-th unknown key from this address (earlier tests sent some) starts the lockout.
     k = codes.count(401)
-    assert 1 <= k <= 5 and codes == [401] * k + [429] * (20 - k), codes
+    assert 1 <= k <= MAX_FAILURES and codes == [401] * k + [429] * (20 - k), codes
     r = get(svc, KEYS["viewer"])  # the right key, from the locked-out address
     assert r.status_code == 429
     retry = int(r.headers["Retry-After"])
@@ -174,7 +224,7 @@ def test_wrong_keys_are_throttled_then_audited(svc: Service) -> None:
     with svc.client("admin") as c:
         failed = c.get("/api/v1/audit", params={"action": "login_failed"}).json()["records"]
         throttled = c.get("/api/v1/audit", params={"action": "login_throttled"}).json()["records"]
-    assert len(failed) == 5 and {r["interface"] for r in failed} <= {"rest", "ui"}
+    assert len(failed) == MAX_FAILURES and {r["interface"] for r in failed} <= {"rest", "ui"}
     assert all("unknown API key from 127.0.0.1" in r["detail"] for r in failed)
     assert f"locked out for {LOCKOUT_S:g} s" in failed[0]["detail"]
     assert len(throttled) == 1 and "127.0.0.1" in throttled[0]["detail"]
