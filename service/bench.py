@@ -57,6 +57,8 @@ class BenchConfig:
     api_key: str = "dev-operator"
     opcua_user: str | None = None
     opcua_password: str | None = None
+    opcua_cert: Path | None = None
+    """a directory from `apo-morl certs client` (cert.der, key.pem) that the service trusts."""
     archive: Path | None = None
     inference_calls: int = 20_000
 
@@ -357,7 +359,12 @@ async def _opcua_client(cfg: BenchConfig, endpoint: str, tmp: Path) -> AsyncIter
 
         key, cert = tmp / "bench_key.pem", tmp / "bench_cert.der"
         uri = "urn:apo-morl:latency-bench"
-        if not cert.exists():
+        if cfg.opcua_cert is not None:  # outside --dev the service needs a certificate it trusts
+            from service.opcua_security import cert_info
+
+            key, cert = cfg.opcua_cert / "key.pem", cfg.opcua_cert / "cert.der"
+            uri = cert_info(cert, "trusted").uri
+        elif not cert.exists():
             await cert_gen.setup_self_signed_certificate(
                 key, cert, uri, socket.gethostname(), [ExtendedKeyUsageOID.CLIENT_AUTH], {"commonName": uri}
             )

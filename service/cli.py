@@ -115,6 +115,9 @@ def latency(
     api_key: Annotated[str, typer.Option(envvar="APO_BENCH_API_KEY", help="operator API key")] = "dev-operator",
     opcua_user: Annotated[str | None, typer.Option(help="OPC UA operator (Basic256Sha256); none: anonymous")] = None,
     opcua_password: Annotated[str | None, typer.Option(envvar="APO_BENCH_OPCUA_PASSWORD")] = None,
+    opcua_cert: Annotated[
+        Path | None, typer.Option(help="client pair from `apo-morl certs client`, trusted by the service")
+    ] = None,
     archive: Annotated[Path | None, typer.Option(help="archive to time and to serve locally")] = None,
     json_out: Annotated[Path | None, typer.Option("--json", help="write raw percentiles here")] = None,
 ) -> None:
@@ -135,6 +138,7 @@ def latency(
         api_key=api_key,
         opcua_user=opcua_user,
         opcua_password=opcua_password,
+        opcua_cert=opcua_cert,
         archive=archive,
     )
     typer.echo(

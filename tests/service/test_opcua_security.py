@@ -7,6 +7,7 @@ subscriber killed with SIGKILL whose session must not outlive the documented bou
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -232,6 +233,26 @@ def test_killed_subscriber_session_is_gone_within_the_bound(svc: Service, pair: 
     gone = time.monotonic() - killed
     print(f"killed subscriber's session gone after {gone:.1f} s (bound {SESSION_TIMEOUT_S:g} s)")
     assert svc.metric("apo_opcua_sessions") == base_sessions
+
+
+def test_latency_bench_runs_against_the_secured_service(svc: Service, pair: tuple[Path, Path], tmp_path: Path) -> None:
+    """`apo-morl bench latency --opcua-cert DIR` connects with a trusted pair (its own would be refused)."""
+    out = tmp_path / "lat.json"
+    r = cli(
+        *("bench", "latency", "--url", svc.url, "--opcua", svc.endpoint, "--api-key", svc.key("operator")),
+        *(
+            "--opcua-user",
+            "operator",
+            "--opcua-password",
+            svc.password("operator"),
+            "--opcua-cert",
+            str(pair[0].parent),
+        ),
+        *("--duration", "3", "--warmup", "0.5", "--subscribers", "1", "--rate", "5", "--json", str(out)),
+    )
+    assert r.returncode == 0, r.stderr
+    res = json.loads(out.read_text())
+    assert res["switch_opcua_ms"]["n"] >= 1 and min(res["opcua_notifications_per_subscriber"]) > 10
 
 
 @pytest.fixture(scope="module")
