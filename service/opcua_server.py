@@ -12,9 +12,9 @@ each with a role (viewer reads; operator also writes priorities and context and
 calls methods; admin has everything). Outside --dev, sessions need a channel of
 at least Sign and a trusted client certificate, writes and calls need
 SignAndEncrypt, and failed logins are throttled (service/opcua_security.py).
-The None endpoint and anonymous access exist only in --dev. Writes to the optimiser's variables pass a gate that checks
-the role and the value and answers with the proper status code, leaving the
-state unchanged on refusal. Requested publishing intervals are clamped to at
+The None endpoint and anonymous access exist only in --dev. Writes to the
+optimiser's variables pass a gate that checks the role and the value and answers
+with the proper status code, leaving the state unchanged on refusal. Requested publishing intervals are clamped to at
 least one control period (50 ms). Per-tick values are written with the fast path.
 """
 
