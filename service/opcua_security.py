@@ -311,11 +311,13 @@ class SessionGuard:
                 "apo-morl certs promote)",
             )
 
-    async def after_activate(self, ch: Channel, processor: UaProcessor, error: Exception | None) -> None:
-        if error is not None:
-            code = int(getattr(error, "code", ua.StatusCodes.BadUserAccessDenied))
-            why = ch.refusal or f"activation refused ({ua.StatusCode(ua.UInt32(code)).name})"
-            await self.refuse(ch, code, why)
+    async def failed(self, ch: Channel, typeid: ua.NodeId, error: Exception) -> None:
+        """CreateSession (a certificate's dates or URI) or ActivateSession (the user) was refused."""
+        code = int(getattr(error, "code", ua.StatusCodes.BadUserAccessDenied))
+        what = "activation" if typeid == _ACTIVATE else "session"
+        await self.refuse(ch, code, ch.refusal or f"{what} refused ({ua.StatusCode(ua.UInt32(code)).name})")
+
+    async def activated(self, ch: Channel, processor: UaProcessor) -> None:
         session = processor.session
         user = session.user if session is not None else None
         await self.audit(
@@ -350,14 +352,15 @@ async def _guarded_process_message(
         if guard is None:
             return await _process_message(self, typeid, requesthdr, seqhdr, body)
         await guard.before(typeid, ch)
-        if typeid != _ACTIVATE:
+        if typeid not in (_CREATE, _ACTIVATE):
             return await _process_message(self, typeid, requesthdr, seqhdr, body)
         try:
             result = await _process_message(self, typeid, requesthdr, seqhdr, body)
         except (ServiceError, ua.UaError) as exc:
-            await guard.after_activate(ch, self, exc)
+            await guard.failed(ch, typeid, exc)  # raises the refusal
             raise
-        await guard.after_activate(ch, self, None)
+        if typeid == _ACTIVATE:
+            await guard.activated(ch, self)
         return result
     finally:
         current_channel.reset(token)

@@ -175,6 +175,19 @@ async def test_untrusted_certificate_refused_until_promoted(svc: Service, tmp_pa
     assert session["new"]["certificate"] == thumbprint
 
 
+async def test_trusted_certificate_must_name_the_clients_application_uri(svc: Service, pair: tuple[Path, Path]) -> None:
+    """A trusted certificate lent to another application (a different URI) is refused."""
+    client = Client(svc.endpoint, timeout=10)
+    client.application_uri = "urn:example:some-other-client"
+    await client.set_security_string(f"Basic256Sha256,SignAndEncrypt,{pair[0]},{pair[1]}")
+    client.set_user("operator")
+    client.set_password(svc.password("operator"))
+    with pytest.raises(ua.uaerrors.BadCertificateUriInvalid):
+        async with client:
+            pass
+    assert any("BadCertificateUriInvalid" in (r["detail"] or "") for r in audit(svc, "login_failed"))
+
+
 def test_private_keys_are_owner_only(svc: Service, pair: tuple[Path, Path]) -> None:
     pki = svc.data_dir / "pki"
     assert (pki / "server_key.pem").stat().st_mode & 0o777 == 0o600
