@@ -100,7 +100,7 @@ async def metrics(
 ) -> PlainTextResponse:
     rt: Runtime = request.app.state.runtime
     if rt.settings.metrics_key_required:  # it shows the e-stop state and the archive ids
-        require("viewer")(request, creds)
+        await require("viewer")(request, creds)
     return PlainTextResponse(generate_latest(rt.metrics.registry), media_type=CONTENT_TYPE_LATEST)
 
 
