@@ -21,6 +21,7 @@ from __future__ import annotations
 import asyncio
 import hmac
 import logging
+import math
 import socket
 from collections.abc import Awaitable, Callable
 from contextvars import ContextVar
@@ -35,9 +36,10 @@ from asyncua.server.internal_session import InternalSession
 from asyncua.server.user_managers import UserManager
 from cryptography.x509.oid import ExtendedKeyUsageOID
 
-from policy_store import ArchiveError, ProductionContext
-from service.runtime import Actor, InputError, Runtime, TickSnapshot
+from policy_store import ArchiveError
+from service.runtime import Actor, Runtime, TickSnapshot
 from service.settings import OpcUaUser, Role, Settings
+from service.validation import STATUS, InputError, Kind, check_context, check_weight_share
 from sim_client.layout import OBJECTIVES
 
 log = logging.getLogger(__name__)
@@ -101,6 +103,12 @@ def _arg(name: str, datatype: int, doc: str, dims: int | None = None) -> ua.Argu
 
 def _status(code: int) -> ua.StatusCode:
     return ua.StatusCode(ua.UInt32(code))
+
+
+def _refused(exc: InputError) -> ua.StatusCode:
+    """The OPC UA answer for a validator refusal, from the same table REST answers from."""
+    log.info("OPC UA input refused (%s): %s", exc.kind.value, exc)
+    return _status(exc.status.opcua)
 
 
 class RoleUserManager(UserManager):
@@ -184,6 +192,12 @@ CONTEXT_FIELDS: dict[str, tuple[str, ua.VariantType, Any]] = {
     "PeoplePresent": ("people_present", ua.VariantType.Boolean, False),
     "Hour": ("hour", ua.VariantType.Double, -1.0),  # -1: no shift clock
 }
+
+
+def _no_clock(hour: Any) -> Any:
+    """OPC UA has no null Double: a negative hour means "no shift clock" (None in the context)."""
+    number = isinstance(hour, int | float) and not isinstance(hour, bool)
+    return None if number and math.isfinite(hour) and hour < 0 else hour
 
 
 #: The longest session timeout granted, ms. A vanished client's session (and its
@@ -384,17 +398,16 @@ class OpcUaServer:
     def _priority_writer(self, index: int) -> Callable[[ua.DataValue, Actor], Awaitable[ua.StatusCode]]:
         async def write(dv: ua.DataValue, actor: Actor) -> ua.StatusCode:
             value = dv.Value.Value if dv.Value is not None else None
-            if not isinstance(value, int | float) or isinstance(value, bool):
+            # One share changes, checked by the REST rule for a weight; the runtime renormalises.
+            try:
+                w = check_weight_share(self.runtime.requested, index, value)
+            except InputError as exc:
                 self.runtime.reject("opcua")
-                return _status(ua.StatusCodes.BadTypeMismatch)
-            # One element changes; the vector is renormalised to sum 1 by the runtime.
-            w = self.runtime.requested.copy()
-            w[index] = float(value)
+                return _refused(exc)
             try:
                 await self.runtime.set_priorities(w.tolist(), actor)
             except InputError as exc:
-                log.info("OPC UA priority write refused: %s", exc)
-                return _status(ua.StatusCodes.BadOutOfRange)
+                return _refused(exc)  # counted by the runtime
             await self._write_priorities()
             return ua.StatusCode()
 
@@ -409,13 +422,12 @@ class OpcUaServer:
                 self.runtime.reject("opcua")
                 return _status(ua.StatusCodes.BadTypeMismatch)
             fields = self.runtime.context.model_dump()
-            fields[attr] = None if attr == "hour" and value is not None and value < 0 else value
+            fields[attr] = _no_clock(value) if attr == "hour" else value
             try:
-                ctx = ProductionContext(**fields)
-            except ValueError as exc:
+                ctx = check_context(fields)
+            except InputError as exc:
                 self.runtime.reject("opcua")
-                log.info("OPC UA context write refused: %s", exc)
-                return _status(ua.StatusCodes.BadOutOfRange)
+                return _refused(exc)
             await self.runtime.set_context(ctx, actor)
             await self.server.write_attribute_value(self.nodes.context[name].nodeid, dv)
             await self._write_priorities()
@@ -446,11 +458,7 @@ class OpcUaServer:
         try:
             result = await self.runtime.set_priorities(list(values or []), self._method_actor())
         except InputError as exc:
-            return (
-                _status(ua.StatusCodes.BadOutOfRange)
-                if "non-negative" in str(exc) or "finite" in str(exc)
-                else _status(ua.StatusCodes.BadInvalidArgument)
-            )
+            return _refused(exc)
         await self._write_priorities()
         return [ua.Variant(result["entry"], ua.VariantType.String)]
 
@@ -459,13 +467,12 @@ class OpcUaServer:
         if len(values) != len(CONTEXT_FIELDS):
             return _status(ua.StatusCodes.BadArgumentsMissing)
         fields = {attr: v for (attr, _, _), v in zip(CONTEXT_FIELDS.values(), values, strict=True)}
-        if fields["hour"] is not None and fields["hour"] < 0:
-            fields["hour"] = None
+        fields["hour"] = _no_clock(fields["hour"])
         try:
-            ctx = ProductionContext(**fields)
-        except ValueError:
+            ctx = check_context(fields)
+        except InputError as exc:
             self.runtime.reject("opcua")
-            return _status(ua.StatusCodes.BadOutOfRange)
+            return _refused(exc)
         result = await self.runtime.set_context(ctx, self._method_actor())
         await self._write_priorities()
         return [ua.Variant(result["entry"], ua.VariantType.String)]
@@ -478,7 +485,7 @@ class OpcUaServer:
         try:
             result = await self.runtime.pin(str(value), self._method_actor())
         except ArchiveError:
-            return _status(ua.StatusCodes.BadInvalidArgument)
+            return _status(STATUS[Kind.unknown_entry].opcua)
         return [ua.Variant(result["entry"], ua.VariantType.String)]
 
     async def _m_estop(self, parent: ua.NodeId, *args: ua.Variant) -> Any:  # arguments ignored

@@ -29,6 +29,7 @@ from policy_store.store import Selection
 from service.audit import AuditLog
 from service.metrics import Metrics
 from service.settings import Role, Settings
+from service.validation import InputError, check_weights
 from sim_client import layout
 from sim_client.cell import Cell
 from sim_client.control import DeployedPolicy
@@ -44,10 +45,6 @@ WINDOW = 2400  # ticks kept for the rolling loop statistics (2 min at 20 Hz)
 SAMPLES = 24_000  # raw tick samples kept for the benchmark (20 min at 20 Hz)
 
 
-class InputError(ValueError):
-    """A request the service refuses; the message says exactly why."""
-
-
 @dataclass(frozen=True)
 class Actor:
     """Who asks: a user name (or API key role), their role and the interface used."""
@@ -58,26 +55,6 @@ class Actor:
 
 
 SYSTEM = Actor("system", "admin", "system")
-
-
-def check_weights(weights: Sequence[float] | NDArray[np.floating]) -> NDArray[np.float64]:
-    """Six finite, non-negative weights, not all zero; returns them normalised to sum 1."""
-    try:
-        w = np.asarray(weights, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise InputError(f"weights must be six numbers: {exc}") from exc
-    if w.shape != (layout.N_OBJECTIVES,):
-        raise InputError(
-            f"weights must have {layout.N_OBJECTIVES} values ({', '.join(layout.OBJECTIVES)}), got {w.size}"
-        )
-    if not np.all(np.isfinite(w)):
-        raise InputError("weights must be finite (no NaN or infinity)")
-    if np.any(w < 0):
-        bad = [layout.OBJECTIVES[i] for i in np.flatnonzero(w < 0)]
-        raise InputError(f"weights must be non-negative; negative: {', '.join(bad)}")
-    if w.sum() <= 0:
-        raise InputError("weights must not all be zero")
-    return w / w.sum()
 
 
 @dataclass

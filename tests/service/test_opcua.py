@@ -103,7 +103,7 @@ async def test_operator_sets_priorities_by_method_and_the_entry_switches(service
 async def test_variable_writes_checked_for_range_and_type(service: Service, client_cert) -> None:
     async with connect(service, client_cert, "operator") as c:
         throughput = await node(c, "Optimiser", "Priorities", "Throughput")
-        await throughput.write_value(ua.DataValue(ua.Variant(5.0, ua.VariantType.Double)))
+        await throughput.write_value(ua.DataValue(ua.Variant(1.0, ua.VariantType.Double)))  # a share: at most 1
         w = rest_status(service)["requested_weights"]
         assert w["throughput"] == max(w.values())
         before = rest_status(service)["requested_weights"]
