@@ -2,23 +2,23 @@
 
 from __future__ import annotations
 
-import io
+import asyncio
 import shutil
-import tarfile
 import time
-import zipfile
 from pathlib import Path
 from typing import Annotated, Literal
 
 import numpy as np
 from fastapi import APIRouter, File, HTTPException, Query, Request, UploadFile, status
+from fastapi import Path as PathParam
 from fastapi.responses import PlainTextResponse
 from prometheus_client import generate_latest
 from prometheus_client.exposition import CONTENT_TYPE_LATEST
 
 from policy_store import ArchiveError, NothingToRollBackError, ProductionContext, UnknownEntryError
 from policy_store.session import LoadedEntry
-from service.api.deps import Admin, Operator, RuntimeDep, Viewer, input_error
+from service.api.deps import Admin, Operator, RuntimeDep, Viewer
+from service.api.errors import refusal
 from service.api.schemas import (
     ArchiveInfo,
     AuditList,
@@ -34,11 +34,15 @@ from service.api.schemas import (
     SwitchResult,
     SwitchSample,
 )
-from service.runtime import InputError, Runtime
+from service.runtime import Actor, InputError, Runtime
+from service.upload import Limits, Refusal, UploadError, iter_chunks, new_staging, unpack
 from sim_client.layout import OBJECTIVES
 
 health = APIRouter(tags=["health"])
 api = APIRouter(prefix="/api/v1")
+#: Integer query parameters end up in SQLite, whose integers are 64-bit.
+INT64_MAX = 2**63 - 1
+EntryId = Annotated[str, PathParam(max_length=128, description="an archive entry id")]
 
 
 def _named(values: list[float] | np.ndarray) -> dict[str, float]:
@@ -126,7 +130,9 @@ async def get_status(rt: RuntimeDep, _: Viewer) -> Status:
 
 
 @api.get("/loop/samples", response_model=LoopSamples, name="loop_samples", tags=["status"])
-async def loop_samples(rt: RuntimeDep, _: Viewer, since_tick: Annotated[int, Query(ge=0)] = 0) -> LoopSamples:
+async def loop_samples(
+    rt: RuntimeDep, _: Viewer, since_tick: Annotated[int, Query(ge=0, le=INT64_MAX)] = 0
+) -> LoopSamples:
     ticks = [s for s in rt.samples if s[0] > since_tick]
     return LoopSamples(
         first_tick=ticks[0][0] if ticks else since_tick + 1,
@@ -158,7 +164,7 @@ async def put_priorities(body: PrioritiesIn, rt: RuntimeDep, actor: Operator) ->
     try:
         return SwitchResult(**await rt.set_priorities(body.weights, actor, received))
     except InputError as exc:
-        raise input_error(exc, "weights") from exc
+        raise refusal(exc) from exc
 
 
 @api.post(
@@ -188,7 +194,7 @@ async def list_policies(rt: RuntimeDep, _: Viewer) -> PolicyList:
     tags=["policies"],
     responses={404: {"description": "no such entry"}},
 )
-async def get_policy(entry_id: str, rt: RuntimeDep, _: Viewer) -> EntryOut:
+async def get_policy(entry_id: EntryId, rt: RuntimeDep, _: Viewer) -> EntryOut:
     try:
         return _entry_out(rt.store.active.entry(entry_id))
     except UnknownEntryError as exc:
@@ -203,7 +209,7 @@ async def get_policy(entry_id: str, rt: RuntimeDep, _: Viewer) -> EntryOut:
     tags=["policies"],
     responses={404: {"description": "no such entry"}},
 )
-async def pin_policy(entry_id: str, rt: RuntimeDep, actor: Operator) -> SwitchResult:
+async def pin_policy(entry_id: EntryId, rt: RuntimeDep, actor: Operator) -> SwitchResult:
     received = time.monotonic()
     try:
         return SwitchResult(**await rt.pin(entry_id, actor, received))
@@ -245,23 +251,85 @@ async def upload_archive(
     actor: Admin,
     archive: Annotated[UploadFile, File(description="a .tar.gz/.tgz/.tar or .zip of an archive directory")],
 ) -> SwitchResult:
-    limit = rt.settings.max_upload_mb * 1024 * 1024
-    data = await archive.read(limit + 1)
-    if len(data) > limit:
-        rt.reject(actor.interface)
-        raise HTTPException(status.HTTP_413_CONTENT_TOO_LARGE, f"upload exceeds {rt.settings.max_upload_mb} MB")
-    target = rt.settings.data_dir / "archives" / f"upload-{time.strftime('%Y%m%dT%H%M%S')}-{time.time_ns() % 10**6}"
+    name = archive.filename or "archive"
     try:
-        root = _extract(data, target)
-    except ValueError as exc:
-        shutil.rmtree(target, ignore_errors=True)
+        root = await _receive_archive(rt, archive)
+    except UploadError as exc:
         rt.reject(actor.interface)
-        raise HTTPException(status.HTTP_400_BAD_REQUEST, str(exc)) from exc
+        await audit_upload_refused(rt, actor, name, exc)
+        detail = [{"loc": ["body", "archive"], "msg": str(exc), "type": exc.kind.value}]
+        raise HTTPException(exc.status, detail) from exc
     try:
         return SwitchResult(**await rt.load_archive(root, actor))
     except ArchiveError as exc:
-        shutil.rmtree(target, ignore_errors=True)
+        await asyncio.to_thread(shutil.rmtree, _archive_dir(rt, root), True)
         raise HTTPException(422, [{"loc": ["body", "archive"], "msg": str(exc), "type": type(exc).__name__}]) from exc
+
+
+#: One upload unpacks at a time; a second one meanwhile is refused rather than queued.
+_unpacking = asyncio.Lock()
+
+
+async def _receive_archive(rt: Runtime, archive: UploadFile) -> Path:
+    """Copy the upload to a staging directory, unpack it there in a bounded subprocess, move it in.
+
+    The staging directory is removed whatever happens; only a fully unpacked archive reaches
+    data_dir/archives.
+    """
+    s = rt.settings
+    if _unpacking.locked():
+        raise UploadError(Refusal.busy, "another upload is being unpacked; try again when it is done")
+    limits = Limits(
+        max_total_bytes=s.upload_max_expanded_mb << 20,
+        max_file_bytes=s.upload_max_file_mb << 20,
+        max_files=s.upload_max_files,
+        timeout_s=s.upload_timeout_s,
+    )
+    async with _unpacking:
+        staging = await asyncio.to_thread(new_staging, s.data_dir)
+        try:
+            src = staging / "upload.bin"
+            await asyncio.to_thread(_copy, archive, src, s.max_upload_mb << 20)
+            root = await unpack(src, staging / "tree", limits)
+            target = s.data_dir / "archives" / staging.name
+            await asyncio.to_thread(_move, staging / "tree", target)
+            return target / root.relative_to(staging / "tree")
+        finally:
+            await asyncio.to_thread(shutil.rmtree, staging, True)
+
+
+def _copy(archive: UploadFile, dest: Path, limit: int) -> None:
+    archive.file.seek(0)
+    with dest.open("wb") as out:
+        for chunk in iter_chunks(archive.file, limit):
+            out.write(chunk)
+
+
+def _move(src: Path, dest: Path) -> None:
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    src.rename(dest)  # same filesystem (both under data_dir): atomic
+
+
+def _archive_dir(rt: Runtime, root: Path) -> Path:
+    """The data_dir/archives/<upload> directory an archive root lies in."""
+    base = rt.settings.data_dir / "archives"
+    return base / root.relative_to(base).parts[0]
+
+
+async def audit_upload_refused(rt: Runtime, actor: Actor, name: str, exc: UploadError) -> None:
+    await rt.audit.record(
+        actor.name, actor.role, actor.interface, "upload_refused", None, name, detail=f"{exc.kind.value}: {exc}"
+    )
+
+
+async def upload_too_large(request: Request, actor: Actor, limit: int) -> None:
+    """The body guard's hook: audit an upload refused for its size before it was read."""
+    rt: Runtime | None = getattr(request.app.state, "runtime", None)
+    if rt is not None:
+        rt.reject(actor.interface)
+        await audit_upload_refused(
+            rt, actor, "archive", UploadError(Refusal.too_large, f"the request body is larger than {limit} bytes")
+        )
 
 
 @api.post(
@@ -300,46 +368,8 @@ async def audit(
     rt: RuntimeDep,
     _: Viewer,
     limit: Annotated[int, Query(ge=1, le=1000)] = 100,
-    since_id: Annotated[int, Query(ge=0)] = 0,
-    action: str | None = None,
+    since_id: Annotated[int, Query(ge=0, le=INT64_MAX)] = 0,
+    action: Annotated[str | None, Query(max_length=64)] = None,
 ) -> AuditList:
     rows = rt.audit.query(limit, since_id, action)
     return AuditList(records=[AuditOut(**r.__dict__) for r in rows])
-
-
-def _extract(data: bytes, target: Path) -> Path:
-    """Unpack an uploaded archive safely (no absolute paths, no '..', no links); returns its root."""
-    target.mkdir(parents=True, exist_ok=False)
-    buf = io.BytesIO(data)
-    if zipfile.is_zipfile(buf):
-        with zipfile.ZipFile(buf) as zf:
-            for name in zf.namelist():
-                _safe(name)
-            zf.extractall(target)
-    else:
-        buf.seek(0)
-        try:
-            with tarfile.open(fileobj=buf, mode="r:*") as tf:
-                members = tf.getmembers()
-                for mem in members:
-                    _safe(mem.name)
-                    if not (mem.isfile() or mem.isdir()):
-                        raise ValueError(f"archive member {mem.name!r} is not a plain file")
-                # Members are already checked above; the "data" filter adds a second guard
-                # where this Python has it (3.11.4+; Debian bookworm ships 3.11.2).
-                if hasattr(tarfile, "data_filter"):
-                    tf.extractall(target, members=members, filter="data")
-                else:
-                    tf.extractall(target, members=members)  # members validated above
-        except tarfile.TarError as exc:
-            raise ValueError(f"not a .tar(.gz) or .zip archive: {exc}") from exc
-    manifests = sorted(target.rglob("manifest.json"), key=lambda p: len(p.parts))
-    if not manifests:
-        raise ValueError("the upload contains no manifest.json")
-    return manifests[0].parent
-
-
-def _safe(name: str) -> None:
-    p = Path(name)
-    if p.is_absolute() or ".." in p.parts:
-        raise ValueError(f"archive member {name!r} escapes the archive directory")
