@@ -4,22 +4,27 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import AsyncIterator, Awaitable, Callable
+from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from pathlib import Path
 
-from fastapi import FastAPI, Request, Response
+from fastapi import FastAPI
 from fastapi.routing import APIRoute
 from fastapi_offline import FastAPIOffline
+from starlette.datastructures import MutableHeaders
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from policy_store import PolicyStore
-from service.api.routes import api, health
+from service.api import errors
+from service.api.guard import BodyGuard
+from service.api.routes import api, health, upload_too_large
 from service.api.ui import ui
 from service.audit import AuditLog
 from service.metrics import Metrics
 from service.opcua_server import OpcUaServer
 from service.runtime import SYSTEM, Runtime
 from service.settings import Settings
+from service.upload import clean_staging
 from sim_client.cell import Cell
 from sim_client.config import CellConfig
 from sim_client.layout import layouts_dict
@@ -65,6 +70,9 @@ def create_app(settings: Settings, store: PolicyStore | None = None) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         cell_config = CellConfig()
+        stale = clean_staging(settings.data_dir)
+        if stale:
+            log.info("removed %d unfinished upload(s) from %s", stale, settings.data_dir / "staging")
         path = archive_path(settings)
         if store is not None:
             archive = store.active
@@ -119,23 +127,58 @@ def create_app(settings: Settings, store: PolicyStore | None = None) -> FastAPI:
     app.include_router(api)
     app.include_router(ui)  # the operator page; its lifespan runs the cell renderer inside the app's
 
-    @app.middleware("http")
-    async def docs_csp(request: Request, call_next: Callable[[Request], Awaitable[Response]]) -> Response:
-        response = await call_next(request)
-        if request.url.path in DOCS_PAGES:
-            response.headers["Content-Security-Policy"] = DOCS_CSP
-        return response
-
-    @app.middleware("http")
-    async def http_latency(request: Request, call_next: Callable[[Request], Awaitable[Response]]) -> Response:
-        t0 = time.perf_counter()
-        response = await call_next(request)
-        runtime: Runtime | None = getattr(request.app.state, "runtime", None)
-        route = request.scope.get("route")
-        if runtime is not None and isinstance(route, APIRoute):
-            runtime.metrics.http.labels(request.method, route.name, str(response.status_code)).observe(
-                time.perf_counter() - t0
-            )
-        return response
-
+    errors.install(app)
+    # Pure ASGI middleware only: a BaseHTTPMiddleware reads the body in a task group, which
+    # would turn the body guard's 413 into an exception group (and FastAPI's 400).
+    app.add_middleware(DocsCsp)
+    app.add_middleware(HttpLatency)
+    # Outermost: nothing below reads a body the guard has not admitted.
+    app.add_middleware(BodyGuard, settings=settings, on_too_large=upload_too_large)
     return app
+
+
+class DocsCsp:
+    """Adds the Content-Security-Policy header to the API documentation pages."""
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http" or scope["path"] not in DOCS_PAGES:
+            await self.app(scope, receive, send)
+            return
+
+        async def with_csp(message: Message) -> None:
+            if message["type"] == "http.response.start":
+                MutableHeaders(scope=message)["Content-Security-Policy"] = DOCS_CSP
+            await send(message)
+
+        await self.app(scope, receive, with_csp)
+
+
+class HttpLatency:
+    """Observes each API request's duration by method, route name and status."""
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        t0 = time.perf_counter()
+        status = 500
+
+        async def watch(message: Message) -> None:
+            nonlocal status
+            if message["type"] == "http.response.start":
+                status = int(message["status"])
+            await send(message)
+
+        try:
+            await self.app(scope, receive, watch)
+        finally:
+            runtime: Runtime | None = getattr(scope["app"].state, "runtime", None)
+            route = scope.get("route")  # the router fills it in on the shared scope
+            if runtime is not None and isinstance(route, APIRoute):
+                runtime.metrics.http.labels(scope["method"], route.name, str(status)).observe(time.perf_counter() - t0)

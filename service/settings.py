@@ -64,7 +64,20 @@ class Settings(BaseSettings):
     seed: int = 0
     """seed of the simulated cell's first episode."""
     log_level: str = "INFO"
-    max_upload_mb: int = Field(100, gt=0)
+
+    # --- bounded input (issue 13): request bodies and archive uploads ---
+    max_body_kb: int = Field(64, gt=0)
+    """largest request body on every route but the archive upload, KiB (JSON bodies are tiny)."""
+    max_upload_mb: int = Field(64, gt=0)
+    """largest archive upload (the compressed file as sent), MiB."""
+    upload_max_expanded_mb: int = Field(512, gt=0)
+    """largest total size of an upload once unpacked, MiB (the default archive is 6 MiB)."""
+    upload_max_file_mb: int = Field(256, gt=0)
+    """largest single file in an upload once unpacked, MiB."""
+    upload_max_files: int = Field(1000, gt=0)
+    """most files and directories in an upload."""
+    upload_timeout_s: float = Field(20.0, gt=0.0)
+    """wall time the unpacking subprocess may take before it is killed and the upload refused, s."""
 
     @field_validator("data_dir")
     @classmethod

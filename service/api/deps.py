@@ -46,6 +46,7 @@ def require(role: Role):  # type: ignore[no-untyped-def]
             raise HTTPException(status.HTTP_403_FORBIDDEN, f"{actor.role} may not do this: requires {role}")
         return actor
 
+    dep.required_role = role  # type: ignore[attr-defined]  # the body guard finds the route's check by it
     return dep
 
 
@@ -53,8 +54,3 @@ RuntimeDep = Annotated[Runtime, Depends(get_runtime)]
 Viewer = Annotated[Actor, Depends(require("viewer"))]
 Operator = Annotated[Actor, Depends(require("operator"))]
 Admin = Annotated[Actor, Depends(require("admin"))]
-
-
-def input_error(exc: Exception, field: str) -> HTTPException:
-    """A 422 with field-level detail, shaped like FastAPI's own validation errors."""
-    return HTTPException(422, [{"loc": ["body", field], "msg": str(exc), "type": "value_error"}])

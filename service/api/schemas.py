@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Any, Literal
 
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field
 
 from policy_store import ProductionContext
 
@@ -15,9 +15,11 @@ class Health(BaseModel):
 
 
 class PrioritiesIn(BaseModel):
+    model_config = ConfigDict(extra="forbid")  # a typo'd `wieghts` is refused, not ignored
+
     weights: list[float] = Field(
-        description="six non-negative weights (throughput, cycle_time, energy, precision, "
-        "wear, safety); normalised to sum 1"
+        description="six weights in [0, 1] (throughput, cycle_time, energy, precision, "
+        "wear, safety), not all zero; normalised to sum 1"
     )
 
 

@@ -1,0 +1,135 @@
+"""The request-body guard: a pure ASGI middleware in front of every route.
+
+Before any byte of a body is read it finds the route, authenticates the caller with the
+route's own key check (`deps.require`), refuses a wrong content type (415) and a declared
+Content-Length over the route's limit (413). While the body streams in it counts the bytes
+and stops the request at the limit, so a client that lies about, or omits, Content-Length
+gets the same 413. JSON routes take at most `max_body_kb`; the archive upload
+`max_upload_mb` plus the multipart framing.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass
+from typing import Literal
+
+from fastapi import HTTPException, Request
+from fastapi import params as fparams
+from fastapi.dependencies.models import Dependant
+from fastapi.routing import APIRoute
+from starlette.datastructures import Headers
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from service.api.deps import _bearer
+from service.runtime import Actor
+from service.settings import Settings
+
+BodyKind = Literal["none", "json", "multipart"]
+#: Room for the multipart boundaries and part headers around an uploaded file.
+MULTIPART_OVERHEAD = 64 * 1024
+#: Called with (request, actor, limit) when a multipart body is refused for its size (to audit it).
+OnTooLarge = Callable[[Request, Actor, int], Awaitable[None]]
+
+
+@dataclass(frozen=True)
+class BodyPolicy:
+    kind: BodyKind
+    limit: int  # bytes
+    check: Callable[..., Actor] | None  # the route's deps.require(role) dependency, if any
+
+
+def _required(dependant: Dependant) -> Callable[..., Actor] | None:
+    for d in dependant.dependencies:
+        if getattr(d.call, "required_role", None) is not None:
+            return d.call
+        found = _required(d)
+        if found is not None:
+            return found
+    return None
+
+
+def _json_type(content_type: str) -> bool:
+    media = content_type.split(";", 1)[0].strip().lower()
+    return media == "application/json" or (media.startswith("application/") and media.endswith("+json"))
+
+
+class BodyGuard:
+    """Authenticate, check the content type and cap the body before the route reads it."""
+
+    def __init__(self, app: ASGIApp, settings: Settings, on_too_large: OnTooLarge | None = None) -> None:
+        self.app = app
+        self.json_limit = settings.max_body_kb * 1024
+        self.upload_limit = settings.max_upload_mb * 1024 * 1024 + MULTIPART_OVERHEAD
+        self.on_too_large = on_too_large
+        self._policies: dict[int, BodyPolicy] = {}
+
+    def policy(self, route: APIRoute | None) -> BodyPolicy:
+        if route is None:
+            return BodyPolicy("none", self.json_limit, None)
+        cached = self._policies.get(id(route))
+        if cached is not None:
+            return cached
+        kind: BodyKind = "none"
+        if route.body_field is not None:
+            form = any(isinstance(p.field_info, fparams.Form) for p in route.dependant.body_params)
+            kind = "multipart" if form else "json"
+        limit = self.upload_limit if kind == "multipart" else self.json_limit
+        policy = BodyPolicy(kind, limit, _required(route.dependant))
+        self._policies[id(route)] = policy
+        return policy
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        # The checks run on the first read of the body: by then the router has put the matched
+        # route in the scope, and not one byte has been read. A refusal raised from `receive`
+        # reaches FastAPI's body parsing, which answers the HTTPException as it stands.
+        received = 0
+        policy: BodyPolicy | None = None
+
+        async def guarded() -> Message:
+            nonlocal received, policy
+            if policy is None:
+                route = scope.get("route")
+                policy = self.policy(route if isinstance(route, APIRoute) else None)
+                if policy.kind != "none":
+                    await self._admit(scope, policy)
+            message = await receive()
+            if message["type"] == "http.request" and policy.kind != "none":
+                received += len(message.get("body", b""))
+                if received > policy.limit:
+                    await self._refuse_size(scope, policy)
+            return message
+
+        await self.app(scope, guarded, send)
+
+    async def _admit(self, scope: Scope, policy: BodyPolicy) -> None:
+        """Key, content type, declared length: in that order, before the body is read."""
+        request = Request(scope)
+        actor: Actor | None = None
+        if policy.check is not None and getattr(request.app.state, "api_keys", None) is not None:
+            actor = policy.check(request, await _bearer(request))  # raises 401/403
+        scope["apo.actor"] = actor
+        headers = Headers(scope=scope)
+        ctype = headers.get("content-type", "")
+        if policy.kind == "json" and not _json_type(ctype):
+            raise HTTPException(415, f"Content-Type must be application/json, got {ctype or 'none'}")
+        if policy.kind == "multipart" and not ctype.lower().startswith("multipart/form-data"):
+            raise HTTPException(
+                415, f"Content-Type must be multipart/form-data with an 'archive' file, got {ctype or 'none'}"
+            )
+        declared = headers.get("content-length")
+        if declared is not None and (not declared.isdigit() or int(declared) > policy.limit):
+            await self._refuse_size(scope, policy)
+
+    async def _refuse_size(self, scope: Scope, policy: BodyPolicy) -> None:
+        actor = scope.get("apo.actor")
+        if policy.kind == "multipart" and actor is not None and self.on_too_large is not None:
+            await self.on_too_large(Request(scope), actor, policy.limit)
+        if policy.kind == "multipart":
+            msg = f"the upload is larger than APO_MAX_UPLOAD_MB = {(policy.limit - MULTIPART_OVERHEAD) >> 20} MiB"
+        else:
+            msg = f"the request body is larger than APO_MAX_BODY_KB = {policy.limit >> 10} KiB"
+        raise HTTPException(413, msg)
