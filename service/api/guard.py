@@ -1,20 +1,20 @@
-"""The request-body guard: a pure ASGI middleware in front of every route.
+"""The request-body guard: a pure ASGI middleware in front of every route, and a route class.
 
-Before any byte of a body is read it finds the route, authenticates the caller with the
-route's own key check (`deps.require`), refuses a wrong content type (415) and a declared
-Content-Length over the route's limit (413). While the body streams in it counts the bytes
-and stops the request at the limit, so a client that lies about, or omits, Content-Length
-gets the same 413. JSON routes take at most `max_body_kb`; the archive upload
-`max_upload_mb` plus the multipart framing.
+Before any byte of a body is read, the route's handler (`GuardedRoute`) has the guard
+authenticate the caller with the route's own key check (`deps.require`), refuse a wrong
+content type (415) and a declared Content-Length over the route's limit (413). While the
+body streams in, the middleware counts the bytes and stops the request at the limit, so a
+client that lies about, or omits, Content-Length gets the same 413. JSON routes take at
+most `max_body_kb`; the archive upload `max_upload_mb` plus the multipart framing.
 """
 
 from __future__ import annotations
 
-from collections.abc import Awaitable, Callable
+from collections.abc import Awaitable, Callable, Coroutine
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
-from fastapi import HTTPException, Request
+from fastapi import HTTPException, Request, Response
 from fastapi import params as fparams
 from fastapi.dependencies.models import Dependant
 from fastapi.routing import APIRoute
@@ -54,6 +54,29 @@ def _json_type(content_type: str) -> bool:
     return media == "application/json" or (media.startswith("application/") and media.endswith("+json"))
 
 
+_GUARD = "apo.body_guard"
+_POLICY = "apo.body_policy"
+
+
+class GuardedRoute(APIRoute):
+    """An APIRoute whose handler has the body guard admit the request before FastAPI reads the body.
+
+    Starlette's form parser may refuse a multipart body (or skip one of the wrong type)
+    without reading it, so the checks cannot wait for the first read there.
+    """
+
+    def get_route_handler(self) -> Callable[[Request], Coroutine[Any, Any, Response]]:
+        handler = super().get_route_handler()
+
+        async def guarded(request: Request) -> Response:
+            guard: BodyGuard | None = request.scope.get(_GUARD)
+            if guard is not None:
+                await guard.admit(request.scope, self)
+            return await handler(request)
+
+        return guarded
+
+
 class BodyGuard:
     """Authenticate, check the content type and cap the body before the route reads it."""
 
@@ -83,19 +106,17 @@ class BodyGuard:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
-        # The checks run on the first read of the body: by then the router has put the matched
-        # route in the scope, and not one byte has been read. A refusal raised from `receive`
-        # reaches FastAPI's body parsing, which answers the HTTPException as it stands.
+        scope[_GUARD] = self
         received = 0
-        policy: BodyPolicy | None = None
 
-        async def guarded() -> Message:
-            nonlocal received, policy
+        async def counted() -> Message:
+            nonlocal received
+            policy: BodyPolicy | None = scope.get(_POLICY)
             if policy is None:
+                # Read before a GuardedRoute admitted it (a route of another class): admit it now,
+                # still before the first byte; the router has put the route in the scope by then.
                 route = scope.get("route")
-                policy = self.policy(route if isinstance(route, APIRoute) else None)
-                if policy.kind != "none":
-                    await self._admit(scope, policy)
+                policy = await self.admit(scope, route if isinstance(route, APIRoute) else None)
             message = await receive()
             if message["type"] == "http.request" and policy.kind != "none":
                 received += len(message.get("body", b""))
@@ -103,7 +124,17 @@ class BodyGuard:
                     await self._refuse_size(scope, policy)
             return message
 
-        await self.app(scope, guarded, send)
+        await self.app(scope, counted, send)
+
+    async def admit(self, scope: Scope, route: APIRoute | None) -> BodyPolicy:
+        """Run the checks for this route once per request; returns its policy."""
+        policy: BodyPolicy | None = scope.get(_POLICY)
+        if policy is None:
+            policy = self.policy(route)
+            scope[_POLICY] = policy
+            if policy.kind != "none":
+                await self._admit(scope, policy)
+        return policy
 
     async def _admit(self, scope: Scope, policy: BodyPolicy) -> None:
         """Key, content type, declared length: in that order, before the body is read."""

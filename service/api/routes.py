@@ -19,6 +19,7 @@ from policy_store import ArchiveError, NothingToRollBackError, ProductionContext
 from policy_store.session import LoadedEntry
 from service.api.deps import Admin, Operator, RuntimeDep, Viewer
 from service.api.errors import refusal
+from service.api.guard import GuardedRoute
 from service.api.schemas import (
     ArchiveInfo,
     AuditList,
@@ -38,8 +39,8 @@ from service.runtime import Actor, InputError, Runtime
 from service.upload import Limits, Refusal, UploadError, iter_chunks, new_staging, unpack
 from sim_client.layout import OBJECTIVES
 
-health = APIRouter(tags=["health"])
-api = APIRouter(prefix="/api/v1")
+health = APIRouter(tags=["health"], route_class=GuardedRoute)
+api = APIRouter(prefix="/api/v1", route_class=GuardedRoute)
 #: Integer query parameters end up in SQLite, whose integers are 64-bit.
 INT64_MAX = 2**63 - 1
 EntryId = Annotated[str, PathParam(max_length=128, description="an archive entry id")]
