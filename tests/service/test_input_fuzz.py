@@ -26,6 +26,7 @@ FUZZ = settings(
     deadline=None,  # each example is a few HTTP round trips to a live process
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
     derandomize=True,  # the same examples on every CI run; a failure reproduces
+    database=None,  # nothing written to .hypothesis in the checkout
 )
 CHANGES = {"priorities", "context", "pin", "unpin", "archive", "rollback", "start", "stop", "estop", "reset"}
 
