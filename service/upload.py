@@ -12,6 +12,7 @@ are removed at start-up. The child imports only the standard library.
 from __future__ import annotations
 
 import asyncio
+import errno
 import json
 import os
 import shutil
@@ -29,6 +30,8 @@ from typing import IO, Any
 
 STAGING = "staging"
 CHUNK = 1 << 20
+#: The unpacking child's address-space limit, bytes.
+ADDRESS_SPACE = 1 << 30
 
 
 class Refusal(StrEnum):
@@ -128,15 +131,18 @@ class _Writer:
             raise UploadError(Refusal.too_large, f"the upload unpacks to more than {self.limits.max_total_bytes} bytes")
 
     def mkdir(self, name: str) -> None:
-        self.path(name).mkdir(parents=True, exist_ok=True)
+        try:
+            self.path(name).mkdir(parents=True, exist_ok=True)
+        except (FileExistsError, NotADirectoryError):
+            raise UploadError(Refusal.unsafe_path, f"archive member {name!r} clashes with a file") from None
 
     def write(self, name: str, src: IO[bytes]) -> None:
         path = self.path(name)
-        path.parent.mkdir(parents=True, exist_ok=True)
         try:
+            path.parent.mkdir(parents=True, exist_ok=True)
             fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o644)
-        except FileExistsError:
-            raise UploadError(Refusal.unsafe_path, f"archive member {name!r} appears twice") from None
+        except (FileExistsError, NotADirectoryError, IsADirectoryError):
+            raise UploadError(Refusal.unsafe_path, f"archive member {name!r} appears twice or clashes") from None
         written = 0
         with os.fdopen(fd, "wb") as out:
             # Count what actually comes out of the decompressor, not what the header said.
@@ -240,13 +246,20 @@ def _child(argv: list[str]) -> int:
     resource.setrlimit(resource.RLIMIT_FSIZE, (limits.max_file_bytes + CHUNK, limits.max_file_bytes + CHUNK))
     cpu = int(limits.timeout_s) + 2
     resource.setrlimit(resource.RLIMIT_CPU, (cpu, cpu))
+    # A zip's central directory is parsed whole: bound the memory a million tiny entries could take.
+    resource.setrlimit(resource.RLIMIT_AS, (ADDRESS_SPACE, ADDRESS_SPACE))
     try:
         root = extract(src, dest, limits)
         result: dict[str, Any] = {"ok": True, "root": str(root.relative_to(dest))}
     except UploadError as exc:
         result = {"ok": False, "kind": exc.kind.value, "message": str(exc)}
-    except OSError as exc:  # EFBIG from the rlimit, a full disk
-        result = {"ok": False, "kind": Refusal.too_large.value, "message": f"could not write the upload: {exc}"}
+    except OSError as exc:
+        # EFBIG from the rlimit or a full disk: too large; anything else is a name the disk refuses.
+        full = exc.errno in (errno.EFBIG, errno.ENOSPC, errno.EDQUOT)
+        kind = Refusal.too_large if full else Refusal.unsafe_path
+        result = {"ok": False, "kind": kind.value, "message": f"could not write the upload: {exc}"}
+    except MemoryError:
+        result = {"ok": False, "kind": Refusal.too_large.value, "message": "the archive's index is too large"}
     sys.stdout.write(json.dumps(result))
     return 0
 
@@ -267,7 +280,10 @@ def clean_staging(data_dir: Path) -> int:
         return 0
     stale = list(root.iterdir())
     for p in stale:
-        shutil.rmtree(p, ignore_errors=True) if p.is_dir() and not p.is_symlink() else p.unlink(missing_ok=True)
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p, ignore_errors=True)
+        else:
+            p.unlink(missing_ok=True)
     return len(stale)
 
 

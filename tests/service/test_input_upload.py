@@ -216,6 +216,22 @@ def test_upload_larger_than_the_limit_is_refused_unread_and_audited(svc: Service
     assert listing(svc.data_dir / "staging") == set()
 
 
+def test_upload_streamed_past_the_limit_without_length_is_cut_off(svc: Service) -> None:
+    def body() -> Iterator[bytes]:
+        yield b'--b\r\nContent-Disposition: form-data; name="archive"; filename="s.tar.gz"\r\n\r\n'
+        for _ in range(17):  # 17 MiB in chunked encoding, no Content-Length to refuse up front
+            yield bytes(MiB)
+        yield b"\r\n--b--\r\n"
+
+    with svc.client("admin") as c:
+        r = c.post("/api/v1/archive", content=body(), headers={"content-type": "multipart/form-data; boundary=b"})
+        assert r.status_code == 413, r.text
+        assert "APO_MAX_UPLOAD_MB = 16 MiB" in r.json()["detail"]
+        rec = c.get("/api/v1/audit", params={"action": "upload_refused", "limit": 1}).json()["records"][0]
+    assert rec["detail"].startswith("too_large:")
+    assert listing(svc.data_dir / "staging") == set()
+
+
 def test_a_good_archive_still_uploads_and_lands_outside_staging(svc: Service, archives: dict[str, Path]) -> None:
     with svc.client("admin") as c:
         r = c.post("/api/v1/archive", files={"archive": ("b.tar.gz", valid_tar_gz(archives["b"]), "application/gzip")})
