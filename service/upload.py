@@ -12,6 +12,7 @@ are removed at start-up. The child imports only the standard library.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import errno
 import json
 import os
@@ -163,7 +164,7 @@ class _Writer:
 
 def _extract_tar(src: Path, w: _Writer) -> None:
     try:
-        # Stream mode: members are read in order and never held in a list.
+        # Stream mode: members in order, no seeking; tarfile's member list stops growing at the file limit.
         with tarfile.open(src, mode="r|*") as tf:
             for m in tf:
                 w.count(m.name)
@@ -322,9 +323,12 @@ async def unpack(src: Path, dest: Path, limits: Limits) -> Path:
     try:
         out, err = await asyncio.wait_for(proc.communicate(), limits.timeout_s)
     except TimeoutError:
-        proc.kill()
-        await proc.wait()
         raise UploadError(Refusal.timeout, f"unpacking took longer than {limits.timeout_s:g} s") from None
+    finally:
+        if proc.returncode is None:  # timed out, or the request was cancelled: no orphan left writing
+            with contextlib.suppress(ProcessLookupError):
+                proc.kill()
+            await proc.wait()
     try:
         result = json.loads(out)
     except ValueError:
