@@ -30,6 +30,7 @@ from policy_store.store import Selection
 from service.audit import AuditLog, AuditUnavailableError
 from service.metrics import Metrics
 from service.settings import Role, Settings
+from service.validation import InputError, check_weights
 from sim_client import layout
 from sim_client.cell import Cell
 from sim_client.control import DeployedPolicy
@@ -48,10 +49,6 @@ HALTS: frozenset[str] = frozenset({"estop", "stop"})
 HALT_AUDIT_TIMEOUT = 2.0  # s a stop's response waits for its audit record before saying it is unconfirmed
 
 
-class InputError(ValueError):
-    """A request the service refuses; the message says exactly why."""
-
-
 @dataclass(frozen=True)
 class Actor:
     """Who asks: a user name (or API key role), their role and the interface used."""
@@ -62,26 +59,6 @@ class Actor:
 
 
 SYSTEM = Actor("system", "admin", "system")
-
-
-def check_weights(weights: Sequence[float] | NDArray[np.floating]) -> NDArray[np.float64]:
-    """Six finite, non-negative weights, not all zero; returns them normalised to sum 1."""
-    try:
-        w = np.asarray(weights, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise InputError(f"weights must be six numbers: {exc}") from exc
-    if w.shape != (layout.N_OBJECTIVES,):
-        raise InputError(
-            f"weights must have {layout.N_OBJECTIVES} values ({', '.join(layout.OBJECTIVES)}), got {w.size}"
-        )
-    if not np.all(np.isfinite(w)):
-        raise InputError("weights must be finite (no NaN or infinity)")
-    if np.any(w < 0):
-        bad = [layout.OBJECTIVES[i] for i in np.flatnonzero(w < 0)]
-        raise InputError(f"weights must be non-negative; negative: {', '.join(bad)}")
-    if w.sum() <= 0:
-        raise InputError("weights must not all be zero")
-    return w / w.sum()
 
 
 @dataclass(frozen=True)
