@@ -108,7 +108,7 @@ async def test_none_channel_with_valid_credentials_is_refused(svc: Service, monk
     with pytest.raises(ua.uaerrors.BadSecurityModeRejected):
         async with client:
             throughput = await node(client, "Optimiser", "Priorities", "Throughput")
-            await throughput.write_value(ua.DataValue(ua.Variant(9.0, ua.VariantType.Double)))
+            await throughput.write_value(ua.DataValue(ua.Variant(0.9, ua.VariantType.Double)))
     assert weights(svc) == before
     rows = [r for r in audit(svc, "login_failed") if "below Sign" in (r["detail"] or "")]
     assert rows and "channel None" in rows[0]["detail"], rows
@@ -121,7 +121,7 @@ async def test_sign_only_channel_reads_but_cannot_write_or_call(svc: Service, pa
         assert await ticks.read_value() >= 0
         throughput = await node(c, "Optimiser", "Priorities", "Throughput")
         with pytest.raises(ua.uaerrors.BadSecurityModeInsufficient):
-            await throughput.write_value(ua.DataValue(ua.Variant(9.0, ua.VariantType.Double)))
+            await throughput.write_value(ua.DataValue(ua.Variant(0.9, ua.VariantType.Double)))
         pri = await node(c, "Optimiser", "Priorities")
         ns = await c.get_namespace_index(NS_URI)
         with pytest.raises(ua.uaerrors.BadSecurityModeInsufficient):
@@ -135,7 +135,7 @@ async def test_sign_only_channel_reads_but_cannot_write_or_call(svc: Service, pa
     # The same operator over SignAndEncrypt may write.
     async with connect(svc, pair, "operator") as c:
         throughput = await node(c, "Optimiser", "Priorities", "Throughput")
-        await throughput.write_value(ua.DataValue(ua.Variant(9.0, ua.VariantType.Double)))
+        await throughput.write_value(ua.DataValue(ua.Variant(0.9, ua.VariantType.Double)))
     assert weights(svc) != before
 
 
