@@ -339,7 +339,14 @@ class Cell:
             accel_scale = np.ones(6) if scale < 1.0 else settings.speed
         else:
             speed, accel_scale = settings.speed, settings.speed
-        if cmd.velocity_mode:
+        if cmd.brake:
+            # A protective stop (category 2): shed every joint's velocity at the full
+            # acceleration limit, time-synchronised so the arm stays on its path, and
+            # stand still. Re-targeting the position where the tick started instead made
+            # the arm overshoot it and creep back for a further 0.35 s at 20-40 mm/s.
+            self.interp.rate_target = 1.0
+            self.interp.plan_velocity(np.zeros(6), speed, accel_scale)
+        elif cmd.velocity_mode:
             self.interp.rate_target = 1.0
             self.interp.plan_velocity(cmd.qd_target, speed, accel_scale)
         else:

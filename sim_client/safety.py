@@ -31,6 +31,7 @@ from numpy.typing import NDArray
 
 from sim_client import kinematics as kin
 from sim_client import specs
+from sim_client.motion import ACCEL_LIMIT, JERK_LIMIT
 
 #: Belt speed cap while someone is in the warning field, m/s (below the reduced
 #: TCP speed, so conveyor tracking still works).
@@ -39,12 +40,16 @@ REDUCED_BELT_SPEED: Final = 0.2
 HUMAN_SPEED: Final = 1.6
 #: Reaction time: the filter acts on the next 50 ms tick, s.
 REACTION_TIME: Final = 0.05
-#: Time to brake the TCP from the fastest it reaches at full speed to 250 mm/s, s.
-#: Derived: a joint at 180 deg/s (pi rad/s) under its 8 rad/s^2 limit sheds the
-#: 1 - 0.25 / 1.1 of its speed that a 1.1 m/s TCP must lose in 0.30 s; measured
-#: (full speed, the field entered at the TCP's fastest, 24 seeds): at most 0.30 s
-#: from the tick the reading changes, reaction included (docs/sim.md).
-BRAKE_TIME: Final = 0.25
+#: Time to shed a joint's speed, s: the longest any joint takes to stop from its top
+#: speed under its acceleration and jerk limits (sim_client.motion): 180 deg/s at
+#: 8 rad/s^2 is 0.393 s, plus 2 a / j = 0.04 s to swing the acceleration from +a to
+#: -a. It bounds both the protective stop (every joint to rest) and the reduced mode
+#: (every joint to its reduced share of that speed). The previous 0.25 s was derived
+#: for a 1.1 m/s TCP; entering the zone when the TCP was fastest (1.2-2.2 m/s) took
+#: up to 0.35 s to reach 250 mm/s (tests/sim_client/test_safety.py, 20 seeds).
+BRAKE_TIME: Final = float(specs.JOINT_SPEED_LIMIT / ACCEL_LIMIT[0] + 2 * ACCEL_LIMIT[0] / JERK_LIMIT[0])
+#: Longest time from a person entering the restricted zone to the arm at rest, s.
+PROTECTIVE_STOP_TIME: Final = REACTION_TIME + BRAKE_TIME
 #: Radius at which the reduced speed starts: the collaborative zone plus the
 #: distance a person covers during the reaction and braking time.
 WARNING_RADIUS: Final = specs.COLLABORATIVE_RADIUS + HUMAN_SPEED * (REACTION_TIME + BRAKE_TIME)

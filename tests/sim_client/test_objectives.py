@@ -6,6 +6,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from scipy import stats
 
 from sim_client import layout
 from sim_client.cell import Cell
@@ -50,6 +51,8 @@ def _run(cfg: CellConfig, policy: Any | None = None, seeds: tuple[int, ...] = SE
     agg["gripper_j"] = np.mean([r.kpis["energy_breakdown_j"]["gripper"] for r in results])
     agg["exposure_s"] = [r.kpis["exposure_s"] for r in results]
     agg["throughput"] = [r.scores[0] for r in results]
+    agg["safety"] = [r.scores[5] for r in results]
+    agg["collisions"] = sum(r.kpis["collisions"] for r in results)
     return agg
 
 
@@ -104,11 +107,16 @@ def test_every_episode_exposes_the_controller_to_a_person() -> None:
 
 
 def test_slowing_down_near_people_scores_higher_on_safety_and_keeps_most_of_the_throughput() -> None:
-    cfg = CellConfig()
-    fast, careful = _run(cfg, speed=1.0), _run(cfg, policy=_SlowNearPeople())
+    # Paired by seed over 8 episodes (2 proved nothing: the gap is about 0.03 and a
+    # seed moves it by as much). The safety filter already slows both near the person,
+    # so what is left is the policy's own caution.
+    cfg, seeds = CellConfig(), tuple(range(500, 508))
+    fast, careful = _run(cfg, seeds=seeds, speed=1.0), _run(cfg, seeds=seeds, policy=_SlowNearPeople())
     assert all(e > 0 for e in fast["exposure_s"] + careful["exposure_s"])
-    assert careful["scores_mean"]["safety"] > fast["scores_mean"]["safety"] + 0.03
-    assert careful["scores_mean"]["throughput"] > 0.8 * fast["scores_mean"]["throughput"]
+    gain = np.array(careful["safety"]) - np.array(fast["safety"])
+    assert stats.ttest_1samp(gain, 0.0, alternative="greater").pvalue < 0.05, gain
+    assert np.mean(careful["throughput"]) > 0.9 * np.mean(fast["throughput"])
+    assert fast["collisions"] == careful["collisions"] == 0
 
 
 def test_safety_is_scored_per_second_of_exposure() -> None:

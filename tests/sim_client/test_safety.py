@@ -10,7 +10,15 @@ from sim_client.cell import Cell
 from sim_client.config import CellConfig
 from sim_client.control import DeployedPolicy
 from sim_client.controller import Q_REFERENCE
-from sim_client.safety import WARNING_RADIUS, filter_action, worst_case_tcp_speed
+from sim_client.motion import ACCEL_LIMIT, JERK_LIMIT
+from sim_client.safety import (
+    BRAKE_TIME,
+    PROTECTIVE_STOP_TIME,
+    REACTION_TIME,
+    WARNING_RADIUS,
+    filter_action,
+    worst_case_tcp_speed,
+)
 
 FAST = layout.physical_to_action(np.array([1.0, 40.0, 0.5, 0.04, 0.1]))
 SLOW = layout.physical_to_action(np.array([0.4, 40.0, 0.5, 0.04, 0.1]))
@@ -40,8 +48,12 @@ def test_reduced_mode_keeps_a_slower_setting_slower() -> None:
 
 
 def test_warning_field_reaches_beyond_the_collaborative_zone_by_the_braking_distance() -> None:
-    assert WARNING_RADIUS > specs.COLLABORATIVE_RADIUS
-    assert pytest.approx(1.0 + 1.6 * (0.05 + 0.25)) == WARNING_RADIUS
+    # The braking time is the joints' own: top speed over the acceleration limit, plus
+    # the jerk-limited swing of the acceleration from +a to -a.
+    assert pytest.approx(np.pi / 8.0 + 2 * 8.0 / 400.0) == BRAKE_TIME
+    assert ACCEL_LIMIT[0] == 8.0 and JERK_LIMIT[0] == 400.0 and pytest.approx(np.pi) == specs.JOINT_SPEED_LIMIT
+    assert pytest.approx(1.0 + 1.6 * (0.05 + BRAKE_TIME)) == WARNING_RADIUS
+    assert WARNING_RADIUS < 1.8  # the person's parking spot: outside, nobody slows the arm
 
 
 def test_restricted_zone_stops() -> None:
@@ -78,3 +90,57 @@ def test_in_the_cell_the_tcp_is_slow_whenever_the_person_is_in_the_collaborative
                 break
     assert inside > 20
     assert worst <= 1.1 * specs.REDUCED_TCP_SPEED
+
+
+#: Seeds of the worst-moment trials (disjoint from training, selection and test seeds).
+WORST_SEEDS = range(7000, 7020)
+
+
+def _at_the_tcps_fastest(seed: int) -> Cell:
+    """A cell at full speed with nobody near, stepped to just past a TCP speed peak above 0.9 m/s."""
+    cell = Cell(CellConfig(person_enabled=False))
+    cell.reset(seed)
+    prev = 0.0
+    for _ in range(2000):
+        cell.step(FAST)
+        if prev > 0.9 and cell.tcp_speed < prev:
+            return cell
+        prev = cell.tcp_speed
+    raise AssertionError(f"seed {seed}: the TCP never went faster than 0.9 m/s")
+
+
+def _ticks_until(cell: Cell, radius: float, done: float, ticks: int) -> tuple[float | None, list[float]]:
+    """Feed a safety-scanner reading of `radius` from now on: the time until the TCP is at or
+    under `done` m/s, and the TCP speeds of `ticks` ticks."""
+    t0, reached, speeds = cell.time, None, []
+    for _ in range(ticks):
+        cell.step(FAST, external_radius=radius)
+        speeds.append(cell.tcp_speed)
+        if reached is None and cell.tcp_speed <= done:
+            reached = cell.time - t0
+    return reached, speeds
+
+
+def test_a_person_entering_the_collaborative_zone_at_the_worst_moment_is_met_slow_in_time() -> None:
+    # The reading changes when the TCP is at its fastest (1.2-2.2 m/s at full speed).
+    # Within REACTION_TIME + BRAKE_TIME it is at or under 250 mm/s, and stays there:
+    # the time the warning field's radius is made of.
+    worst = 0.0
+    for seed in WORST_SEEDS:
+        cell = _at_the_tcps_fastest(seed)
+        reached, speeds = _ticks_until(cell, 0.8, specs.REDUCED_TCP_SPEED, 40)
+        assert reached is not None, f"seed {seed}: never slowed to 250 mm/s"
+        worst = max(worst, reached)
+        after = speeds[round(reached / cell.cfg.ctrl_dt) :]
+        assert max(after) <= 1.1 * specs.REDUCED_TCP_SPEED, f"seed {seed}: {max(after):.3f} m/s after slowing"
+    assert worst <= REACTION_TIME + BRAKE_TIME + 1e-9, worst
+
+
+def test_a_person_entering_the_restricted_zone_brings_the_arm_to_rest_within_the_stop_time() -> None:
+    for seed in WORST_SEEDS:
+        cell = _at_the_tcps_fastest(seed)
+        reached, speeds = _ticks_until(cell, 0.4, 0.01, 30)
+        assert reached is not None and reached <= PROTECTIVE_STOP_TIME + 1e-9, (seed, reached)
+        # At rest means at rest: no creep back to where the stop began.
+        assert max(speeds[round(reached / cell.cfg.ctrl_dt) :]) <= 0.01, seed
+        assert cell.protective_stop
