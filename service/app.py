@@ -63,6 +63,15 @@ def new_store(settings: Settings) -> PolicyStore:
     )
 
 
+def _brake_note(runtime: Runtime) -> str:
+    """When a signal braked the arm: its last running tick and the first tick at rest."""
+    if runtime.brake_requested is None:
+        return ""
+    why, tick, speed = runtime.brake_requested
+    rest = "not at rest" if runtime.rest_tick is None else f"at rest at tick {runtime.rest_tick}"
+    return f"; {why}: braking from tick {tick + 1} at {speed:.2f} rad/s, {rest}"
+
+
 def create_app(settings: Settings, store: PolicyStore | None = None) -> FastAPI:
     """The service app; everything stateful starts in its lifespan, on the server's event loop.
 
@@ -120,7 +129,7 @@ def create_app(settings: Settings, store: PolicyStore | None = None) -> FastAPI:
                     "shutdown",
                     None,
                     None,
-                    detail=f"{runtime.counts['ticks']} ticks, {runtime.counts['missed']} missed",
+                    detail=f"{runtime.counts['ticks']} ticks, {runtime.counts['missed']} missed" + _brake_note(runtime),
                 )
             audit.close()
             log.info("service stopped cleanly")

@@ -117,7 +117,9 @@ def _prepare(
         ssl_certfile=str(settings.tls_certfile) if settings.tls_certfile else None,
         ssl_keyfile=str(settings.tls_keyfile) if settings.tls_keyfile else None,
     )
-    return uvicorn.Server(config)
+    from service.server import BrakingServer
+
+    return BrakingServer(config)
 
 
 def latency(

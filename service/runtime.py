@@ -180,6 +180,11 @@ class Runtime:
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="control")
         self._task: asyncio.Task[None] | None = None
         self._stopping = False
+        #: (why, last tick before it, fastest joint then in rad/s) once a signal asked the arm
+        #: to brake (brake_now).
+        self.brake_requested: tuple[str, int, float] | None = None
+        #: First tick at which the arm was at rest while stopping (shutdown).
+        self.rest_tick: int | None = None
         self._episode = 0
         self._seed = settings.seed
         self._compute: deque[float] = deque(maxlen=WINDOW)
@@ -220,6 +225,19 @@ class Runtime:
     def running(self) -> bool:
         return self._task is not None and not self._task.done()
 
+    def brake_now(self, reason: str) -> None:
+        """Stop the arm from the next tick, from a signal handler: no await, no lock, no audit first.
+
+        A stop acts even when nothing else can (the fail-closed audit's one exception); the
+        tick it took effect at is kept for the shutdown record.
+        """
+        if self._stopping:
+            return
+        self._stopping = True
+        self.state = "stopped"
+        self.brake_requested = (reason, self.counts["ticks"], max(map(abs, self.snapshot.joint_vel)))
+        log.warning("%s: braking from tick %d", reason, self.counts["ticks"] + 1)
+
     async def shutdown(self, brake_ticks: int = 20) -> None:
         """Protective stop: brake the arm over a few ticks, then end the loop."""
         if self._task is None:
@@ -227,9 +245,9 @@ class Runtime:
         self._stopping = True
         self.state = "stopped"
         for _ in range(brake_ticks):
-            await asyncio.sleep(self.settings.control_period)
             if max(abs(v) for v in self.snapshot.joint_vel) < 1e-3:
                 break
+            await asyncio.sleep(self.settings.control_period)
         self._task.cancel()
         with contextlib.suppress(asyncio.CancelledError):
             await self._task
@@ -605,6 +623,8 @@ class Runtime:
             if v is not None:
                 gauge.set(v)
         self.snapshot = snap
+        if self.brake_requested is not None and self.rest_tick is None and max(map(abs, snap.joint_vel)) < 1e-3:
+            self.rest_tick = snap.tick  # the first tick at rest after a stop signal
         for listener in self.listeners:
             try:
                 listener(snap)

@@ -2,13 +2,18 @@
 
 from __future__ import annotations
 
+import math
 import os
+import re
 import signal
+import socket
 import sqlite3
 import subprocess
 import sys
+import time
 from pathlib import Path
 
+from sim_client.safety import PROTECTIVE_STOP_TIME
 from tests.service.conftest import make_archive, make_trap_archive, start_service
 
 
@@ -56,6 +61,42 @@ def test_sigterm_stops_cleanly(tmp_path: Path) -> None:
     # WAL checkpointed on close: nothing left in the log file.
     wal = svc.data_dir / "audit.db-wal"
     assert not wal.exists() or wal.stat().st_size == 0
+
+
+def test_sigterm_with_a_request_open_brakes_at_once_and_exits_cleanly(tmp_path: Path) -> None:
+    # uvicorn waits up to 5 s for open requests before the lifespan shuts down; the arm
+    # used to keep moving all that time (4.8 s, 93 ticks). It must brake at the next tick.
+    svc = start_service(tmp_path, make_archive(tmp_path / "a", 4), dev=True)
+    with svc.client("viewer") as c:
+        deadline = time.monotonic() + 60
+        while c.get("/api/v1/status").json()["phase"] not in ("approach", "transport"):
+            assert time.monotonic() < deadline, "the arm never moved"
+            time.sleep(0.05)
+    # A request in flight: headers sent, the body promised and never finished.
+    sock = socket.create_connection(("127.0.0.1", svc.http_port))
+    try:
+        sock.sendall(
+            b"PUT /api/v1/priorities HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer dev-operator\r\n"
+            b"Content-Type: application/json\r\nContent-Length: 60\r\n\r\n{"
+        )
+        time.sleep(0.1)
+        t0 = time.monotonic()
+        assert svc.stop(signal.SIGTERM) == 0
+        took = time.monotonic() - t0
+    finally:
+        sock.close()
+    log = svc.log()
+    assert "SIGTERM: braking from tick" in log and "service stopped cleanly" in log
+    db = sqlite3.connect(svc.data_dir / "audit.db")
+    action, detail = db.execute("SELECT action, detail FROM audit ORDER BY id DESC LIMIT 1").fetchone()
+    assert action == "shutdown"
+    found = re.search(r"SIGTERM: braking from tick (\d+) at ([\d.]+) rad/s, at rest at tick (\d+)", detail)
+    assert found, detail
+    first, speed, rest = int(found[1]), float(found[2]), int(found[3])
+    assert speed > 0.05, detail  # it was moving
+    # At rest within the protective stop time, counted in 50 ms ticks from the first braking tick.
+    assert rest - first + 1 <= math.ceil(PROTECTIVE_STOP_TIME / 0.05), detail
+    assert took > 1.0  # the request really was open: the graceful shutdown waited for it
 
 
 def _serve(args: list[str], env: dict[str, str]) -> subprocess.CompletedProcess[str]:
