@@ -16,7 +16,9 @@ from fastapi_offline import FastAPIOffline
 from starlette.datastructures import MutableHeaders
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from policy_store import PolicyStore
+from policy_store import ArchiveError, PolicyStore
+from policy_store.archive import LoadedArchive
+from service import persist
 from service.api import errors
 from service.api.guard import BodyGuard
 from service.api.routes import api, health, upload_too_large
@@ -63,11 +65,34 @@ def new_store(settings: Settings) -> PolicyStore:
     )
 
 
-def create_app(settings: Settings, store: PolicyStore | None = None) -> FastAPI:
+def restore_plan(settings: Settings) -> persist.Restore:
+    """Which archive start-up loads: the one in the state file when there is one, else the configured one."""
+    return persist.plan(
+        settings.data_dir, archive_path(settings), DEFAULT_ARCHIVE, settings.restore_state and settings.persist_state
+    )
+
+
+def load_planned(store: PolicyStore, plan: persist.Restore, fallback: Path) -> LoadedArchive:
+    """Load the plan's archive; if the saved one fails validation, say so in the plan and load `fallback`.
+
+    An ArchiveError from `fallback` itself propagates (nothing left to fall back to).
+    """
+    if plan.archive != fallback:
+        try:
+            return store.load(plan.archive)
+        except ArchiveError as exc:
+            saved = plan.saved.archive_id if plan.saved is not None else "?"
+            plan.lost.append(f"archive {saved}: {plan.archive} fails validation: {exc}")
+            plan.archive = fallback
+    return store.load(fallback)
+
+
+def create_app(settings: Settings, store: PolicyStore | None = None, restore: persist.Restore | None = None) -> FastAPI:
     """The service app; everything stateful starts in its lifespan, on the server's event loop.
 
     `store` may come with its archive already loaded (the CLI loads it first, to report a bad
-    archive before anything starts); otherwise the lifespan loads `archive_path(settings)`.
+    archive before anything starts) and `restore` with the plan it loaded it by; otherwise the
+    lifespan plans and loads (the state file's archive, else `archive_path(settings)`).
     """
     settings.check_secrets()
 
@@ -77,20 +102,23 @@ def create_app(settings: Settings, store: PolicyStore | None = None) -> FastAPI:
         stale = clean_staging(settings.data_dir)
         if stale:
             log.info("removed %d unfinished upload(s) from %s", stale, settings.data_dir / "staging")
-        path = archive_path(settings)
         if store is not None:
+            plan = restore or persist.Restore(None, archive_path(settings))
             archive = store.active
             policies = store
         else:
+            plan = restore or restore_plan(settings)
             policies = new_store(settings)
-            archive = policies.load(path)  # a bad archive at start-up is fatal: there is nothing to fall back to
+            # A bad configured archive at start-up is fatal: there is nothing to fall back to.
+            archive = load_planned(policies, plan, archive_path(settings))
+        path = plan.archive
         log.info("archive %s: %d entries from %s", archive.archive_id, len(archive.entries), path)
         metrics = Metrics()
         audit = AuditLog(
             settings.data_dir / "audit.db",
             on_failure=lambda action, _: metrics.audit_failures.labels(action=action).inc(),
         )
-        runtime = Runtime(settings, policies, audit, metrics, Cell(cell_config))
+        runtime = Runtime(settings, policies, audit, metrics, Cell(cell_config), embedded=DEFAULT_ARCHIVE)
         opcua = OpcUaServer(runtime, settings)
         app.state.runtime = runtime
         app.state.key_source = KeySource(settings.load_keys, settings.api_keys_file)
@@ -102,6 +130,7 @@ def create_app(settings: Settings, store: PolicyStore | None = None) -> FastAPI:
         await audit.record(
             SYSTEM.name, SYSTEM.role, SYSTEM.interface, "startup", None, archive.archive_id, detail=f"archive {path}"
         )
+        await runtime.restore(plan)  # before the loop and OPC UA: both start from the restored record
         # OPC UA first: building its address space keeps the loop busy for seconds,
         # which would count as missed deadlines if the control loop already ran.
         await opcua.start()
@@ -142,6 +171,13 @@ def create_app(settings: Settings, store: PolicyStore | None = None) -> FastAPI:
     @app.exception_handler(AuditUnavailableError)
     async def audit_unavailable(request: Request, exc: AuditUnavailableError) -> JSONResponse:
         # Raised before the change was applied (service/runtime.py): refuse it, loudly.
+        return JSONResponse(
+            {"detail": f"{exc}; the change was not applied"}, status_code=503, headers={"Retry-After": "10"}
+        )
+
+    @app.exception_handler(persist.PersistError)
+    async def state_unsaved(request: Request, exc: persist.PersistError) -> JSONResponse:
+        # Raised after the audit row, before the change was applied (service/runtime.py).
         return JSONResponse(
             {"detail": f"{exc}; the change was not applied"}, status_code=503, headers={"Retry-After": "10"}
         )

@@ -36,12 +36,23 @@ def serve(
         Path | None, typer.Option(help="PEM certificate: serve REST over HTTPS (APO_TLS_CERTFILE)")
     ] = None,
     tls_keyfile: Annotated[Path | None, typer.Option(help="its PEM private key (APO_TLS_KEYFILE)")] = None,
+    discard_state: Annotated[
+        bool,
+        typer.Option(
+            "--discard-state",
+            help="start from --archive (or the embedded one) with uniform weights, not from the state saved in "
+            "DATA_DIR/state.json (APO_RESTORE_STATE=false); audited. Without it a restart restores the saved state "
+            "and a given --archive only applies to a first start.",
+        ),
+    ] = False,
 ) -> None:
     """Serve the archive: REST on --http-port, OPC UA on --opcua-port, the cell at 20 Hz."""
     from service.startup import StartupError
 
     try:
-        server = _prepare(archive, http_port, opcua_port, data_dir, env_file, dev, tls_certfile, tls_keyfile)
+        server = _prepare(
+            archive, http_port, opcua_port, data_dir, env_file, dev, tls_certfile, tls_keyfile, discard_state
+        )
     except StartupError as exc:
         if debug:
             raise
@@ -70,6 +81,7 @@ def _prepare(
     dev: bool,
     tls_certfile: Path | None = None,
     tls_keyfile: Path | None = None,
+    discard_state: bool = False,
 ) -> uvicorn.Server:
     """Settings, secrets, data directory, ports and archive, cheapest first; a uvicorn server ready to run.
 
@@ -79,7 +91,7 @@ def _prepare(
 
     from policy_store import ArchiveError
     from service import startup
-    from service.app import archive_path, create_app, new_store
+    from service.app import archive_path, create_app, load_planned, new_store, restore_plan
 
     given: dict[str, Any] = {
         "archive": archive,
@@ -92,6 +104,8 @@ def _prepare(
     overrides = {k: v for k, v in given.items() if v is not None}
     if dev:
         overrides["dev"] = True
+    if discard_state:
+        overrides["restore_state"] = False
     settings = startup.load_settings(overrides, env_file)
     startup.check_secrets(settings)
     startup.check_data_dir(settings.data_dir, overrides)
@@ -102,12 +116,20 @@ def _prepare(
     logging.getLogger("asyncua").setLevel(logging.WARNING)
     store = new_store(settings)
     path = archive_path(settings)
+    plan = restore_plan(settings)
+    if plan.saved is not None and plan.archive != path and "archive" in overrides:
+        logging.getLogger(__name__).warning(
+            "--archive %s not loaded: restoring the saved archive %s (serve --discard-state starts from --archive)",
+            path,
+            plan.archive,
+        )
     try:
-        store.load(path)  # a bad archive at start-up is fatal: there is nothing to fall back to
-    except ArchiveError as exc:
+        # The saved archive, or the configured one if it is gone or refused (the plan notes the loss).
+        load_planned(store, plan, path)
+    except ArchiveError as exc:  # the configured archive is bad: there is nothing to fall back to
         raise startup.archive_error(path, exc, overrides) from exc
     config = uvicorn.Config(
-        create_app(settings, store),
+        create_app(settings, store, plan),
         host=settings.http_host,
         port=settings.http_port,
         log_level="info",

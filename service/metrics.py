@@ -64,6 +64,17 @@ class Metrics:
             "wear_per_placement": Gauge("apo_kpi_wear_per_placement", "wear index per placement", registry=r),
             "min_separation_m": Gauge("apo_kpi_min_separation_meters", "closest approach to a person", registry=r),
         }
+        # --- the state record and the state file (issue 12) ---
+        self.state_version = Gauge("apo_state_version", "version of the cell's state record", registry=r)
+        self.state_save_failures = Counter(
+            "apo_state_save_failures_total", "changes refused because the state file could not be written", registry=r
+        )
+        self.state_restore_lost = Counter(
+            "apo_state_restore_lost_total",
+            "what a restart could not restore (archive, pin, everything)",
+            ["what"],
+            registry=r,
+        )
         self._entry_labels: tuple[str, str] | None = None
 
     def set_active_entry(self, entry: str, archive: str) -> None:

@@ -6,6 +6,10 @@ Address space (namespace `urn:apo-morl:sorting-cell`):
     Objects/MotionDeviceSystem/Controllers/Controller/ParameterSet/TotalEnergyConsumption
     Objects/MotionDeviceSystem/SafetyStates/SafetyState/ParameterSet/{EmergencyStop, ProtectiveStop}
     Objects/Optimiser/{Priorities, Context, ActivePolicy, KPIs, LoopStats}, methods SelectPolicy, EmergencyStop
+    Objects/Optimiser/Priorities/{Throughput, ..., Safety, Weights (Double[6], written atomically)}
+
+The Priorities and Context nodes show the runtime's state record (service/state.py): written
+from each tick's snapshot when its version changes, and at once after a command from OPC UA.
 
 Security: Basic256Sha256 Sign and SignAndEncrypt with username/password users,
 each with a role (viewer reads; operator also writes priorities and context and
@@ -43,8 +47,9 @@ from policy_store import ArchiveError
 from service.opcua_security import GUARD_ATTR, SessionGuard, TrustList, current_channel
 from service.runtime import Actor, Runtime, TickSnapshot
 from service.settings import OpcUaUser, Role, Settings
+from service.state import CellState
 from service.throttle import FailureThrottle
-from service.validation import STATUS, InputError, Kind, check_context, check_weight_share
+from service.validation import STATUS, InputError, Kind, check_context
 from sim_client.layout import OBJECTIVES
 
 log = logging.getLogger(__name__)
@@ -191,6 +196,7 @@ class Nodes:
     estop: Node | None = None
     pstop: Node | None = None
     priorities: list[Node] = field(default_factory=list)
+    weights: Node | None = None
     context: dict[str, Node] = field(default_factory=dict)
     active_id: Node | None = None
     active_weights: Node | None = None
@@ -216,6 +222,11 @@ def _no_clock(hour: Any) -> Any:
     return None if number and math.isfinite(hour) and hour < 0 else hour
 
 
+def _context_value(attr: str, value: Any) -> Any:
+    """A context field as its node holds it (no shift clock: -1)."""
+    return -1.0 if attr == "hour" and value is None else value
+
+
 #: The shortest session timeout granted, ms (asyncua's default floor).
 MIN_SESSION_TIMEOUT_MS = 5_000
 
@@ -233,6 +244,7 @@ class OpcUaServer:
         self._writable: dict[ua.NodeId, Callable[[ua.DataValue, Actor], Awaitable[ua.StatusCode]]] = {}
         self._queue: asyncio.Queue[TickSnapshot] = asyncio.Queue(maxsize=1)
         self._pump: asyncio.Task[None] | None = None
+        self._shown = 0  # version of the state record the Priorities and Context nodes show
         self.endpoint = f"opc.tcp://{settings.opcua_host}:{settings.opcua_port}{ENDPOINT_PATH}"
         self.trust = TrustList(settings.data_dir / "pki")
         self.throttle = FailureThrottle(
@@ -345,6 +357,18 @@ class OpcUaServer:
             node = await self._var(pri, name, float(w[i]), ua.VariantType.Double, writable=True)
             n.priorities.append(node)
             self._writable[node.nodeid] = self._priority_writer(i)
+        n.weights = await pri.add_variable(
+            ns,
+            "Weights",
+            ua.Variant([float(x) for x in w], ua.VariantType.Double),
+            datatype=ua.NodeId(ua.Int32(ua.ObjectIds.Double)),
+        )
+        await n.weights.write_attribute(ua.AttributeIds.ValueRank, ua.DataValue(ua.Variant(1, ua.VariantType.Int32)))
+        await n.weights.write_attribute(
+            ua.AttributeIds.ArrayDimensions, ua.DataValue(ua.Variant([6], ua.VariantType.UInt32))
+        )
+        await n.weights.set_writable()
+        self._writable[n.weights.nodeid] = self._weights_writer
         await pri.add_method(
             ns,
             "SetPriorities",
@@ -353,8 +377,9 @@ class OpcUaServer:
             [_arg("Entry", ua.ObjectIds.String, "the entry selected")],
         )
         ctx = await opt.add_object(ns, "Context")
-        for name, (_attr, vtype, default) in CONTEXT_FIELDS.items():
-            node = await self._var(ctx, name, default, vtype, writable=True)
+        shown = self.runtime.context.model_dump()
+        for name, (attr, vtype, _default) in CONTEXT_FIELDS.items():
+            node = await self._var(ctx, name, _context_value(attr, shown[attr]), vtype, writable=True)
             n.context[name] = node
             self._writable[node.nodeid] = self._context_writer(name)
         await ctx.add_method(
@@ -431,20 +456,30 @@ class OpcUaServer:
     def _priority_writer(self, index: int) -> Callable[[ua.DataValue, Actor], Awaitable[ua.StatusCode]]:
         async def write(dv: ua.DataValue, actor: Actor) -> ua.StatusCode:
             value = dv.Value.Value if dv.Value is not None else None
-            # One share changes, checked by the REST rule for a weight; the runtime renormalises.
+            # That share becomes `value` and the others are rescaled (runtime.set_share), checked
+            # and applied inside the runtime's lock: two concurrent single writes both count.
             try:
-                w = check_weight_share(self.runtime.requested, index, value)
-            except InputError as exc:
-                self.runtime.reject("opcua")
-                return _refused(exc)
-            try:
-                await self.runtime.set_priorities(w.tolist(), actor)
+                await self.runtime.set_share(index, value, actor)
             except InputError as exc:
                 return _refused(exc)  # counted by the runtime
-            await self._write_priorities()
+            await self._show(self.runtime.record)
             return ua.StatusCode()
 
         return write
+
+    async def _weights_writer(self, dv: ua.DataValue, actor: Actor) -> ua.StatusCode:
+        """All six at once: the same validator and command as REST PUT /priorities."""
+        variant = dv.Value
+        if variant is None or variant.VariantType not in (ua.VariantType.Double, ua.VariantType.Float):
+            self.runtime.reject("opcua")
+            return _status(ua.StatusCodes.BadTypeMismatch)
+        values = variant.Value if isinstance(variant.Value, list) else [variant.Value]
+        try:
+            await self.runtime.set_priorities(values, actor)
+        except InputError as exc:
+            return _refused(exc)  # counted by the runtime
+        await self._show(self.runtime.record)
+        return ua.StatusCode()
 
     def _context_writer(self, name: str) -> Callable[[ua.DataValue, Actor], Awaitable[ua.StatusCode]]:
         attr, vtype, _ = CONTEXT_FIELDS[name]
@@ -454,25 +489,30 @@ class OpcUaServer:
             if dv.Value is None or dv.Value.VariantType != vtype:
                 self.runtime.reject("opcua")
                 return _status(ua.StatusCodes.BadTypeMismatch)
-            fields = self.runtime.context.model_dump()
-            fields[attr] = _no_clock(value) if attr == "hour" else value
+            # The field is merged into the current context inside the runtime's lock.
             try:
-                ctx = check_context(fields)
+                await self.runtime.update_context({attr: _no_clock(value) if attr == "hour" else value}, actor)
             except InputError as exc:
-                self.runtime.reject("opcua")
-                return _refused(exc)
-            await self.runtime.set_context(ctx, actor)
-            await self.server.write_attribute_value(self.nodes.context[name].nodeid, dv)
-            await self._write_priorities()
+                return _refused(exc)  # counted by the runtime
+            await self._show(self.runtime.record)
             return ua.StatusCode()
 
         return write
 
-    async def _write_priorities(self) -> None:
-        for node, v in zip(self.nodes.priorities, self.runtime.requested, strict=True):
-            await self.server.write_attribute_value(
-                node.nodeid, ua.DataValue(ua.Variant(float(v), ua.VariantType.Double))
-            )
+    async def _show(self, record: CellState) -> None:
+        """Write the Priorities, Weights and Context nodes from a state record newer than the one shown."""
+        if record.version <= self._shown:
+            return
+        self._shown = record.version
+        n, write = self.nodes, self.server.write_attribute_value
+        d = ua.VariantType.Double
+        for node, v in zip(n.priorities, record.weights, strict=True):
+            await write(node.nodeid, ua.DataValue(ua.Variant(float(v), d)))
+        assert n.weights is not None
+        await write(n.weights.nodeid, ua.DataValue(ua.Variant([float(v) for v in record.weights], d)))
+        ctx = record.context.model_dump()
+        for name, (attr, vtype, _) in CONTEXT_FIELDS.items():
+            await write(n.context[name].nodeid, ua.DataValue(ua.Variant(_context_value(attr, ctx[attr]), vtype)))
 
     # --- methods (the request-level rules already refused viewers) -----------------
     def _method_actor(self) -> Actor:
@@ -492,7 +532,7 @@ class OpcUaServer:
             result = await self.runtime.set_priorities(list(values or []), self._method_actor())
         except InputError as exc:
             return _refused(exc)
-        await self._write_priorities()
+        await self._show(self.runtime.record)
         return [ua.Variant(result["entry"], ua.VariantType.String)]
 
     async def _m_set_context(self, parent: ua.NodeId, *args: ua.Variant) -> Any:
@@ -507,7 +547,7 @@ class OpcUaServer:
             self.runtime.reject("opcua")
             return _refused(exc)
         result = await self.runtime.set_context(ctx, self._method_actor())
-        await self._write_priorities()
+        await self._show(self.runtime.record)
         return [ua.Variant(result["entry"], ua.VariantType.String)]
 
     async def _m_select_policy(self, parent: ua.NodeId, *args: ua.Variant) -> Any:
@@ -519,6 +559,7 @@ class OpcUaServer:
             result = await self.runtime.pin(str(value), self._method_actor())
         except ArchiveError:
             return _status(STATUS[Kind.unknown_entry].opcua)
+        await self._show(self.runtime.record)
         return [ua.Variant(result["entry"], ua.VariantType.String)]
 
     async def _m_estop(self, parent: ua.NodeId, *args: ua.Variant) -> Any:  # arguments ignored
@@ -586,6 +627,8 @@ class OpcUaServer:
             await write(n.kpis[name].nodeid, dv(float(kv) if kv is not None else float("nan"), d))
         for name, key in LOOP_NAMES.items():
             await write(n.loop[name].nodeid, dv(float(snap.loop.get(key, 0.0)), d))
+        if snap.record is not None:  # whichever interface changed them
+            await self._show(snap.record)
 
 
 __all__ = ["NAMESPACE_URI", "OBJECTIVES", "OpcUaServer"]

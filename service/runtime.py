@@ -16,21 +16,23 @@ import logging
 import math
 import time
 from collections import deque
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, cast
 
 import numpy as np
 from numpy.typing import NDArray
 
 from policy_store import ArchiveError, ContextAdapter, NothingToRollBackError, PolicyStore, ProductionContext
 from policy_store.store import Selection
+from service import persist
 from service.audit import AuditLog, AuditUnavailableError
 from service.metrics import Metrics
 from service.settings import Role, Settings
-from service.validation import InputError, check_weights
+from service.state import CellState, RunState, Source
+from service.validation import InputError, check_context, check_weight_share, check_weights
 from sim_client import layout
 from sim_client.cell import Cell
 from sim_client.control import DeployedPolicy
@@ -40,7 +42,6 @@ log = logging.getLogger(__name__)
 
 Interface = Literal["rest", "opcua", "ui", "system"]
 ControlCommand = Literal["start", "stop", "estop", "reset"]
-RunState = Literal["running", "stopped", "estop"]
 LATE_THRESHOLD = 0.001  # s: a tick starting later than this after its deadline is "late"
 WINDOW = 2400  # ticks kept for the rolling loop statistics (2 min at 20 Hz)
 SAMPLES = 24_000  # raw tick samples kept for the benchmark (20 min at 20 Hz)
@@ -67,6 +68,8 @@ class ControlOutcome:
 
     state: RunState
     audit_error: str | None = None
+    version: int = 0
+    """the state record's version after the command."""
 
 
 @dataclass
@@ -74,6 +77,7 @@ class PendingSwitch:
     selection: Selection
     requested_at: float  # time.monotonic() (= the event loop clock)
     actor: Actor
+    previous: str | None = None  # the entry it replaced, set when the loop applies it
 
     @property
     def interface(self) -> Interface:
@@ -105,6 +109,8 @@ class TickSnapshot:
     kpis: dict[str, int | float | None] = field(default_factory=dict)
     totals: dict[str, int | float] = field(default_factory=dict)
     loop: dict[str, float] = field(default_factory=dict)
+    record: CellState | None = None
+    """the state record this tick ran with (the interfaces show it)."""
 
 
 @dataclass(frozen=True)
@@ -124,6 +130,34 @@ class TickResult:
     inference_s: float
     fallback: str | None
     decided: bool  # the policy ran this tick (every decision_ticks, or at once after a switch)
+
+
+def _source(actor: Actor) -> Source:
+    """The source of explicit weights: the interface they came in on."""
+    return actor.interface if actor.interface in ("rest", "opcua", "ui") else "rest"
+
+
+def rebalance(w: NDArray[np.float64], index: int) -> NDArray[np.float64]:
+    """`w` with share `index` kept and the others rescaled to sum to 1 - w[index] (equal if all 0).
+
+    What a single OPC UA per-objective write does (and the page's sliders): the share written is
+    exactly the share in force afterwards. `w[index]` must lie in [0, 1].
+    """
+    out = np.array(w, dtype=np.float64)
+    v = float(out[index])
+    mask = np.arange(out.size) != index
+    rest = float(out[mask].sum())
+    out[mask] = out[mask] * ((1.0 - v) / rest) if rest > 1e-12 else (1.0 - v) / (out.size - 1)
+    return out
+
+
+class _Smoother(ContextAdapter):
+    """The context adapter, able to start its smoothing from weights set explicitly."""
+
+    def start_from(self, weights: NDArray[np.float64]) -> None:
+        # ContextAdapter keeps the last weights it returned in `_weights` and smooths the next
+        # context from them; explicit weights take their place.
+        self._weights = np.array(weights, dtype=np.float64)
 
 
 class _GuardedPolicy:
@@ -156,7 +190,13 @@ class Runtime:
     """Owns the cell, the policy store, the context adapter and the loop."""
 
     def __init__(
-        self, settings: Settings, store: PolicyStore, audit: AuditLog, metrics: Metrics, cell: Cell | None = None
+        self,
+        settings: Settings,
+        store: PolicyStore,
+        audit: AuditLog,
+        metrics: Metrics,
+        cell: Cell | None = None,
+        embedded: Path | None = None,
     ) -> None:
         self.settings = settings
         self.store = store
@@ -167,11 +207,23 @@ class Runtime:
         # the same stack the trainer evaluates with (sim_client.control).
         self.stack = DeployedPolicy(self.cell)
         self._guard = _GuardedPolicy(scripted_action())
-        self.adapter = ContextAdapter()
-        self.requested = np.full(layout.N_OBJECTIVES, 1.0 / layout.N_OBJECTIVES)
-        self.context = ProductionContext()
-        self.state: RunState = "stopped"
-        self.selection: Selection = store.select(self.requested)
+        self.adapter = _Smoother()
+        #: the embedded default archive (named so in the state file); None: no embedded archive.
+        self.embedded = embedded or Path("/nonexistent")
+        uniform = np.full(layout.N_OBJECTIVES, 1.0 / layout.N_OBJECTIVES)
+        self.selection: Selection = store.select(uniform)
+        # The one record of what the cell runs and why (service/state.py); replaced on every change.
+        self.record = CellState(
+            version=1,
+            weights=tuple(uniform.tolist()),
+            source="default",
+            context=ProductionContext(),
+            entry=self.selection.id,
+            pinned=store.pinned,
+            run="stopped",
+            archive=store.active.archive_id,
+        )
+        self.restored = False  # set by restore(): a restart stays stopped until an operator starts it
         self.pending: PendingSwitch | None = None
         self._changes = asyncio.Lock()  # validate, audit, apply: one change at a time
         self._halts = 0  # stops and e-stops so far: a start or reset recorded meanwhile is not applied
@@ -211,8 +263,12 @@ class Runtime:
 
     # --- lifecycle -----------------------------------------------------------------
     async def start(self) -> None:
-        if self.settings.autostart:
-            self.state = "running"
+        if self.settings.autostart and not self.restored:
+            self._set_run("running")
+        elif self.settings.autostart:
+            log.info(
+                "restarted: the cell stays stopped until an operator starts it (autostart applies to a first start)"
+            )
         self._task = asyncio.create_task(self._loop(), name="control-loop")
         self.metrics.loop_running.set(1)
 
@@ -225,7 +281,7 @@ class Runtime:
         if self._task is None:
             return
         self._stopping = True
-        self.state = "stopped"
+        self._set_run("stopped")
         for _ in range(brake_ticks):
             await asyncio.sleep(self.settings.control_period)
             if max(abs(v) for v in self.snapshot.joint_vel) < 1e-3:
@@ -243,18 +299,40 @@ class Runtime:
             max(abs(v) for v in self.snapshot.joint_vel) < 1e-3,
         )
 
+    # --- the state record -------------------------------------------------------------
+    @property
+    def requested(self) -> NDArray[np.float64]:
+        """The requested weights of the current record (a copy: the record never changes)."""
+        return np.array(self.record.weights, dtype=np.float64)
+
+    @property
+    def context(self) -> ProductionContext:
+        return self.record.context
+
+    @property
+    def state(self) -> RunState:
+        return self.record.run
+
+    def _set_run(self, run: RunState) -> None:
+        """A run-state change: no await, so it lands between any two other commands."""
+        if run != self.record.run:
+            self.record = self.record.next(run=run)
+        self.metrics.estop.set(1 if run == "estop" else 0)
+
     # --- requests ------------------------------------------------------------------
     def reject(self, interface: Interface) -> None:
         self.counts["rejected"] += 1
         self.metrics.rejected.labels(interface=interface).inc()
 
-    # Every change: validate, audit, then apply, under `_changes` so that two requests
-    # never interleave between their audit record and their effect. The result is built
-    # from what was applied, never read back after an await. A change whose record does
-    # not reach the disk raises AuditUnavailableError before anything changed.
+    # Every change is one command: validate, audit, save the state file, then apply, under
+    # `_changes`, so two commands never interleave between their record and their effect.
+    # The answer is built from the record applied (with its version), never read back after
+    # an await. A change whose audit row or state file does not reach the disk raises
+    # AuditUnavailableError or PersistError before anything changed.
     async def set_priorities(
         self, weights: Sequence[float], actor: Actor, received: float | None = None
     ) -> dict[str, Any]:
+        """Explicit weights (REST, the page, OPC UA SetPriorities or the Weights variable)."""
         t = received if received is not None else time.monotonic()
         async with self._changes:
             try:
@@ -262,48 +340,92 @@ class Runtime:
             except InputError:
                 self.reject(actor.interface)
                 raise
-            selection = self._select(w)
-            await self._audit(actor, "priorities", self.requested.tolist(), w.tolist())
-            return self._commit(w, selection, actor, t)
+            return await self._set_weights(w, actor, t)
+
+    async def set_share(self, index: int, value: Any, actor: Actor, received: float | None = None) -> dict[str, Any]:
+        """One objective's share (an OPC UA per-objective node): that share becomes `value`, the
+        others keep their ratios and are rescaled to fill the rest (equal shares if they were all 0).
+
+        Read, modify and write happen under the lock, so two concurrent single writes both count.
+        """
+        t = received if received is not None else time.monotonic()
+        async with self._changes:
+            try:
+                w = check_weights(rebalance(check_weight_share(self.requested, index, value), index))
+            except InputError:
+                self.reject(actor.interface)
+                raise
+            return await self._set_weights(w, actor, t)
+
+    async def _set_weights(self, w: NDArray[np.float64], actor: Actor, t: float) -> dict[str, Any]:
+        selection = self._select(w)
+        new = self.record.next(weights=tuple(w.tolist()), source=_source(actor), entry=selection.id)
+        await self._record(actor, "priorities", self.requested.tolist(), w.tolist(), new)
+        # Explicit weights are now in force: the next context change smooths from them, not from
+        # whatever the context rules produced last.
+        self.adapter.start_from(w)
+        return self._commit(new, selection, actor, t)
 
     async def set_context(
         self, context: ProductionContext, actor: Actor, received: float | None = None
     ) -> dict[str, Any]:
         t = received if received is not None else time.monotonic()
         async with self._changes:
-            # The adapter smooths successive contexts: update a copy, keep it only once audited.
-            # (update() assigns a new array, so a shallow copy shares nothing it mutates.)
-            adapter = copy.copy(self.adapter)
-            w = np.asarray(adapter.update(context), dtype=np.float64)
-            selection = self._select(w)
-            await self._audit(
-                actor,
-                "context",
-                self.context.model_dump(),
-                context.model_dump(),
-                detail=f"weights {self.requested.tolist()} -> {w.tolist()}",
-            )
-            self.adapter = adapter
-            return self._commit(w, selection, actor, t, context)
+            return await self._set_context(context, actor, t)
+
+    async def update_context(
+        self, fields: Mapping[str, Any], actor: Actor, received: float | None = None
+    ) -> dict[str, Any]:
+        """Some fields of the current context (an OPC UA Context node write), merged under the lock."""
+        t = received if received is not None else time.monotonic()
+        async with self._changes:
+            try:
+                context = check_context({**self.context.model_dump(), **fields})
+            except InputError:
+                self.reject(actor.interface)
+                raise
+            return await self._set_context(context, actor, t)
+
+    async def _set_context(self, context: ProductionContext, actor: Actor, t: float) -> dict[str, Any]:
+        """The context command's body; the caller holds `_changes`."""
+        # The adapter smooths successive contexts: update a copy, keep it only once audited.
+        # (update() assigns a new array, so a shallow copy shares nothing it mutates.)
+        adapter = copy.copy(self.adapter)
+        w = np.asarray(adapter.update(context), dtype=np.float64)
+        selection = self._select(w)
+        new = self.record.next(weights=tuple(w.tolist()), source="context", context=context, entry=selection.id)
+        await self._record(
+            actor,
+            "context",
+            self.context.model_dump(),
+            context.model_dump(),
+            new,
+            detail=f"weights {self.requested.tolist()} -> {w.tolist()}",
+        )
+        self.adapter = adapter
+        return self._commit(new, selection, actor, t)
 
     async def pin(self, entry_id: str, actor: Actor, received: float | None = None) -> dict[str, Any]:
         t = received if received is not None else time.monotonic()
         async with self._changes:
             try:
-                self.store.active.entry(entry_id)  # UnknownEntryError, before anything changes
+                entry = self.store.active.entry(entry_id)  # UnknownEntryError, before anything changes
             except ArchiveError:
                 self.reject(actor.interface)
                 raise
-            await self._audit(actor, "pin", self.store.pinned, entry_id)
+            new = self.record.next(pinned=entry.id, entry=entry.id)
+            await self._record(actor, "pin", self.store.pinned, entry_id, new)
             self.store.pin(entry_id)
-            return self._commit(self.requested, self._select(self.requested), actor, t)
+            return self._commit(new, self._select(self.requested), actor, t)
 
     async def unpin(self, actor: Actor, received: float | None = None) -> dict[str, Any]:
         t = received if received is not None else time.monotonic()
         async with self._changes:
-            await self._audit(actor, "unpin", self.store.pinned, None)
+            new = self.record.next(pinned=None)
+            await self._record(actor, "unpin", self.store.pinned, None, new)
             self.store.unpin()
-            return self._commit(self.requested, self._select(self.requested), actor, t)
+            selection = self._select(self.requested)
+            return self._commit(replace(new, entry=selection.id), selection, actor, t)
 
     async def load_archive(self, path: Path, actor: Actor) -> dict[str, Any]:
         """Validate an archive (in a thread: ONNX loading takes a while), audit, then hot-swap it."""
@@ -318,12 +440,16 @@ class Runtime:
             raise
         archive = prepared.archive
         async with self._changes:
-            await self._audit(
+            pinned = self.store.pinned if self.store.pinned in archive.by_id else None  # as activate() keeps it
+            new = self.record.next(archive=archive.archive_id, pinned=pinned)
+            await self._record(
                 actor,
                 "archive",
                 self.store.active.archive_id,
                 archive.archive_id,
+                new,
                 detail=f"{len(archive.entries)} entries from {path}",
+                archive_path=archive.path,
             )
             self.store.activate(prepared)
             self.metrics.archive_version.set(self.store.version)
@@ -331,7 +457,7 @@ class Runtime:
             return {
                 "archive": archive.archive_id,
                 "entries": len(archive.entries),
-                **self._commit(self.requested, selection, actor, time.monotonic()),
+                **self._commit(replace(new, entry=selection.id), selection, actor, time.monotonic()),
             }
 
     async def rollback(self, actor: Actor) -> dict[str, Any]:
@@ -340,14 +466,17 @@ class Runtime:
             if len(history) < 2:
                 self.reject(actor.interface)
                 raise NothingToRollBackError("no previous archive to roll back to")
-            await self._audit(actor, "rollback", history[0].archive_id, history[1].archive_id)
+            new = self.record.next(archive=history[1].archive_id, pinned=None)  # rollback() clears the pin
+            await self._record(
+                actor, "rollback", history[0].archive_id, history[1].archive_id, new, archive_path=history[1].path
+            )
             archive = self.store.rollback()
             self.metrics.archive_version.set(self.store.version)
             selection = self._select(self.requested)
             return {
                 "archive": archive.archive_id,
                 "entries": len(archive.entries),
-                **self._commit(self.requested, selection, actor, time.monotonic()),
+                **self._commit(replace(new, entry=selection.id), selection, actor, time.monotonic()),
             }
 
     async def control(self, command: ControlCommand, actor: Actor) -> RunState:
@@ -380,17 +509,16 @@ class Runtime:
                 raise InputError(
                     f"a stop arrived while the {command} was being recorded; the {command} was not applied"
                 )
-            self.state = new
-            self.metrics.estop.set(1 if new == "estop" else 0)
-            return ControlOutcome(new)
+            self._set_run(new)
+            return ControlOutcome(new, version=self.record.version)
 
     async def _halt(self, command: ControlCommand, actor: Actor) -> ControlOutcome:
         """Stop first, then record: a stop never waits on, or fails with, the audit log."""
         old = self.state
         new: RunState = "estop" if command == "estop" or old == "estop" else "stopped"
-        self.state = new
+        self._set_run(new)
+        version = self.record.version
         self._halts += 1
-        self.metrics.estop.set(1 if new == "estop" else 0)
         task = asyncio.ensure_future(self._audit(actor, command, old, new))
         done, _ = await asyncio.wait({task}, timeout=HALT_AUDIT_TIMEOUT)
         what = "emergency stop" if command == "estop" else "stop"
@@ -401,10 +529,10 @@ class Runtime:
             error = str(task.exception())
         else:
             task.result()  # anything else is a bug: raise it
-            return ControlOutcome(new)
+            return ControlOutcome(new, version=version)
         message = f"{error}; the {what} took effect but is not in the audit log"
         log.critical("%s by %s (%s): %s", what, actor.name, actor.interface, message)
-        return ControlOutcome(new, message)
+        return ControlOutcome(new, message, version)
 
     def _select(self, requested: NDArray[np.float64]) -> Selection:
         return self.store.select(requested, self.settings.selection_mode)
@@ -412,28 +540,110 @@ class Runtime:
     async def _audit(self, actor: Actor, action: str, old: Any, new: Any, detail: str | None = None) -> None:
         await self.audit.record(actor.name, actor.role, actor.interface, action, old, new, detail)
 
-    def _commit(
+    async def _record(
         self,
-        requested: NDArray[np.float64],
-        selection: Selection,
         actor: Actor,
-        received: float,
-        context: ProductionContext | None = None,
-    ) -> dict[str, Any]:
-        """Apply an audited change of weights (and context) and its selection; no await, so nothing interleaves."""
+        action: str,
+        old: Any,
+        new: Any,
+        state: CellState,
+        detail: str | None = None,
+        archive_path: Path | None = None,
+    ) -> None:
+        """Audit a change to `state`, then write the state file; both before anything changes."""
+        note = f"version {self.record.version} -> {state.version}, source {state.in_force}"
+        await self._audit(actor, action, old, new, f"{detail}; {note}" if detail else note)
+        if not self.settings.persist_state:
+            return
+        ref = persist.archive_ref(archive_path or self.store.active.path, self.embedded)
+        try:
+            await asyncio.to_thread(persist.save, self.settings.data_dir, state, ref)
+        except persist.PersistError as exc:
+            self.metrics.state_save_failures.inc()
+            log.critical("%s by %s not applied: %s", action, actor.name, exc)
+            with contextlib.suppress(AuditUnavailableError):
+                await self._audit(actor, "aborted", action, None, detail=f"{exc}; the change was not applied")
+            raise
+
+    def _commit(self, state: CellState, selection: Selection, actor: Actor, received: float) -> dict[str, Any]:
+        """Apply an audited record and its selection; no await, so nothing interleaves."""
         current = self.pending.selection if self.pending is not None else self.selection
         changed = selection.entry is not current.entry or selection.archive is not current.archive
-        self.requested = requested
-        if context is not None:
-            self.context = context
+        self.record = state
         if changed:
             self.pending = PendingSwitch(selection, received, actor)
         return {
-            "requested": requested.tolist(),
+            "requested": list(state.weights),
             "entry": selection.id,
             "mode": selection.mode,
             "switch_pending": changed,
+            "version": state.version,
+            "source": state.in_force,
         }
+
+    # --- restore ---------------------------------------------------------------------
+    async def restore(self, plan: persist.Restore) -> None:
+        """Apply what start-up restored (before the loop starts) and say so in the audit log.
+
+        The cell stays stopped until an operator starts it. Whatever could not be restored is
+        an alarm: an audit row, a log line and apo_state_restore_lost_total.
+        """
+        lost = list(plan.lost)
+        saved = plan.saved
+        restored: dict[str, Any] = {"archive": self.store.active.archive_id, "path": str(self.store.active.path)}
+        if saved is not None:
+            if saved.archive_id != self.store.active.archive_id and not lost:
+                lost.append(f"archive {saved.archive_id}: {plan.archive} now holds {self.store.active.archive_id}")
+            w = check_weights(saved.weights)
+            source = cast(Source, saved.source)
+            self.adapter.start_from(w)
+            pinned = None
+            if saved.pinned is not None:
+                if saved.pinned in self.store.active.by_id:
+                    self.store.pin(saved.pinned)
+                    pinned = saved.pinned
+                else:
+                    lost.append(f"pin {saved.pinned}: not in archive {self.store.active.archive_id}")
+            self.selection = self._select(w)
+            self.stack.reset(self._seed, self.selection.entry.weights)
+            self.metrics.set_active_entry(self.selection.id, self.store.active.archive_id)
+            self.record = replace(
+                self.record,
+                version=saved.version + 1,
+                weights=tuple(w.tolist()),
+                source=source,
+                context=saved.context,
+                pinned=pinned,
+                entry=self.selection.id,
+                archive=self.store.active.archive_id,
+                run="stopped",
+            )
+            restored.update(weights=list(self.record.weights), source=source, context=saved.context.model_dump())
+            restored.update(pinned=pinned)
+        restored["version"] = self.record.version
+        self._set_run("stopped")
+        if saved is not None and not lost:
+            detail = "run state stopped until an operator starts it"
+            await self._audit(SYSTEM, "restored", None, restored, detail)
+            log.info(
+                "restored archive %s, priorities (%s), context and pin %s; stopped until started",
+                self.store.active.archive_id,
+                self.record.source,
+                self.record.pinned,
+            )
+        elif lost:
+            for what in lost:
+                self.metrics.state_restore_lost.labels(what=what.split(":", 1)[0].split(" ")[0]).inc()
+            detail = "lost: " + "; ".join(lost) + f"; running archive {self.store.active.archive_id}"
+            detail += ", stopped until an operator starts it"
+            log.error("state not fully restored: %s", detail)
+            await self._audit(SYSTEM, "restore_lost", None, restored, detail)
+        elif plan.discarded:
+            await self._audit(SYSTEM, "restore_discarded", None, restored, "saved state discarded on request")
+        if self.settings.persist_state and (saved is not None or plan.discarded or lost):
+            ref = persist.archive_ref(self.store.active.path, self.embedded)
+            await asyncio.to_thread(persist.save, self.settings.data_dir, self.record, ref)
+        self.restored = saved is not None or bool(lost) or plan.discarded
 
     # --- the loop ------------------------------------------------------------------
     async def _loop(self) -> None:
@@ -444,12 +654,13 @@ class Runtime:
             start = loop.time()
             lateness = max(0.0, start - deadline)
             switch = self._apply_pending()
+            record = self.record  # one read: the tick runs, and publishes, this record
             try:
-                result = await loop.run_in_executor(self._executor, self._tick, self.selection, self.state, switch)
+                result = await loop.run_in_executor(self._executor, self._tick, self.selection, record.run, switch)
             except Exception:  # pragma: no cover - a bug, not bad input: keep the loop alive and visible
                 log.exception("tick failed")
                 result = None
-            self._account(lateness, result, switch, start)
+            self._account(lateness, result, switch, start, record)
             deadline += period
             now = loop.time()
             if now > deadline:
@@ -466,6 +677,7 @@ class Runtime:
         if p is None:
             return None
         self.pending = None
+        p.previous = self.selection.id
         self.selection = p.selection
         return p
 
@@ -547,7 +759,12 @@ class Runtime:
         )
 
     def _account(
-        self, lateness: float, result: TickResult | None, switch: PendingSwitch | None, started: float
+        self,
+        lateness: float,
+        result: TickResult | None,
+        switch: PendingSwitch | None,
+        started: float,
+        record: CellState,
     ) -> None:
         m = self.metrics
         self.counts["ticks"] += 1
@@ -579,7 +796,7 @@ class Runtime:
             self.counts["switches"] += 1
             m.switches.labels(interface=switch.interface).inc()
             m.set_active_entry(switch.selection.id, switch.selection.archive.archive_id)
-            previous = self.last_switch["entry"] if self.last_switch else None
+            previous = switch.previous
             self.last_switch = {
                 "entry": switch.selection.id,
                 "interface": switch.interface,
@@ -599,6 +816,8 @@ class Runtime:
             )
         snap = result.snapshot
         snap.loop = self.loop_stats()
+        snap.record = record
+        m.state_version.set(record.version)
         m.protective_stop.set(1 if snap.protective_stop else 0)
         for key, gauge in m.kpi.items():
             v = snap.kpis.get(key)

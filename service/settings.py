@@ -69,6 +69,14 @@ class Settings(BaseSettings):
     """seed of the simulated cell's first episode."""
     log_level: str = "INFO"
 
+    # --- the state record (issue 12): what survives a restart ---
+    persist_state: bool = True
+    """keep the archive, priorities, context and pin in DATA_DIR/state.json (atomically, before each change
+    is acknowledged) and restore them on start (docs/service.md#state)."""
+    restore_state: bool = True
+    """restore DATA_DIR/state.json on start; false (`serve --discard-state`) starts from --archive or the
+    embedded default with uniform weights, audited as `restore_discarded`."""
+
     # --- bounded input (issue 13): request bodies and archive uploads ---
     max_body_kb: int = Field(64, gt=0)
     """largest request body on every route but the archive upload, KiB (JSON bodies are tiny)."""

@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import shutil
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -48,7 +49,7 @@ INT64_MAX = 2**63 - 1
 EntryId = Annotated[str, PathParam(max_length=128, description="an archive entry id")]
 
 
-def _named(values: list[float] | np.ndarray) -> dict[str, float]:
+def _named(values: Sequence[float] | np.ndarray) -> dict[str, float]:
     return {o: float(v) for o, v in zip(OBJECTIVES, values, strict=True)}
 
 
@@ -113,8 +114,9 @@ async def metrics(
 async def get_status(rt: RuntimeDep, _: Viewer) -> Status:
     s = rt.snapshot
     sel = rt.selection
+    rec = rt.record  # one read: the fields below agree with each other
     return Status(
-        state=rt.state,
+        state=rec.run,
         phase=s.phase,
         tick=s.tick,
         sim_time=s.time,
@@ -124,9 +126,9 @@ async def get_status(rt: RuntimeDep, _: Viewer) -> Status:
             "weights": _named(sel.entry.weights),
             "predicted": _named(sel.entry.entry.objectives.mean),
         },
-        requested_weights=_named(rt.requested),
-        context=rt.context,
-        pinned=rt.store.pinned,
+        requested_weights=_named(rec.weights),
+        context=rec.context,
+        pinned=rec.pinned,
         archive=_archive_info(rt),
         loop=rt.loop_stats(),
         kpis=s.kpis,
@@ -139,6 +141,8 @@ async def get_status(rt: RuntimeDep, _: Viewer) -> Status:
             "fallback_active": s.fallback_active,
         },
         last_switch=rt.last_switch,
+        state_version=rec.version,
+        source=rec.in_force,
     )
 
 
@@ -160,8 +164,15 @@ async def loop_samples(
 
 @api.get("/priorities", response_model=Priorities, name="get_priorities", tags=["priorities"])
 async def get_priorities(rt: RuntimeDep, _: Viewer) -> Priorities:
-    source: Literal["explicit", "context"] = "context" if rt.context != ProductionContext() else "explicit"
-    return Priorities(weights=_named(rt.requested), source=source, context=rt.context)
+    rec = rt.record
+    return Priorities(
+        weights=_named(rec.weights),
+        source=rec.in_force,
+        weights_source=rec.source,
+        context=rec.context,
+        pinned=rec.pinned,
+        version=rec.version,
+    )
 
 
 @api.put(
@@ -375,7 +386,7 @@ async def control(
         outcome = await rt.run_command(command, actor)
     except InputError as exc:
         raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from exc
-    return ControlResult(state=outcome.state, audit_error=outcome.audit_error)
+    return ControlResult(state=outcome.state, version=outcome.version, audit_error=outcome.audit_error)
 
 
 @api.get("/audit", response_model=AuditList, name="audit", tags=["audit"])

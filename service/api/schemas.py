@@ -23,10 +23,19 @@ class PrioritiesIn(BaseModel):
     )
 
 
+Source = Literal["rest", "opcua", "ui", "context", "pin", "default"]
+
+
 class Priorities(BaseModel):
     weights: dict[str, float]
-    source: Literal["explicit", "context"]
+    source: Source = Field(
+        description="what decides the active entry: `pin` while an entry is pinned, else who set the weights "
+        "(`rest`, `opcua`, `ui`, `context`; `default` for the uniform weights of a first start)"
+    )
+    weights_source: Source = Field(description="who set the weights (they apply again after an unpin)")
     context: ProductionContext
+    pinned: str | None
+    version: int = Field(description="version of the state record these values are from")
 
 
 class SwitchResult(BaseModel):
@@ -34,6 +43,8 @@ class SwitchResult(BaseModel):
     entry: str
     mode: str
     switch_pending: bool
+    version: int = Field(description="version of the state record after the change")
+    source: Source
     archive: str | None = None
     entries: int | None = None
 
@@ -81,10 +92,13 @@ class Status(BaseModel):
     totals: dict[str, int | float] = Field(description="part counts and episodes since start-up, energy in J")
     safety: dict[str, Any]
     last_switch: dict[str, Any] | None
+    state_version: int = Field(description="version of the state record (requested weights, context, pin, run state)")
+    source: Source = Field(description="what decides the active entry, as in GET /priorities")
 
 
 class ControlResult(BaseModel):
     state: str
+    version: int = Field(description="version of the state record after the command")
     audit_error: str | None = Field(
         None, description="set when a stop or e-stop took effect but its audit record could not be written"
     )

@@ -243,7 +243,7 @@ async def test_a_stop_acts_even_when_the_audit_cannot_be_written(app: InProcess,
         assert (await state(app))["rows"] == rows
         # Audited normally once the disk works: no audit_error in the answer.
         r = await c.post(f"/api/v1/control/{name}")
-        assert r.json() == {"state": after}
+        assert r.json()["state"] == after and "audit_error" not in r.json()
 
 
 async def test_a_start_recorded_while_an_estop_arrives_is_not_applied(app: InProcess) -> None:

@@ -94,8 +94,8 @@ def test_on_a_full_data_disk_changes_are_refused_and_an_estop_still_stops(full_d
         assert c.get("/api/v1/status").json()["state"] == "estop"  # stays stopped until it can be audited
         assert svc.metric("apo_audit_write_failures_total") >= 6
         filler.unlink()
-        assert c.post("/api/v1/control/reset").json() == {"state": "stopped"}
-        assert c.post("/api/v1/control/start").json() == {"state": "running"}
+        assert c.post("/api/v1/control/reset").json()["state"] == "stopped"
+        assert c.post("/api/v1/control/start").json()["state"] == "running"
         last = c.get("/api/v1/audit", params={"limit": 2}).json()["records"]
     assert [r["action"] for r in last] == ["start", "reset"]
     svc.stop()

@@ -76,7 +76,7 @@ def test_counters_are_integers_and_empty_fields_are_left_out(service: Service) -
         ctx = c.post("/api/v1/context", json={}).json()
     # Only the archive operations fill in archive and entries; elsewhere they are left out, not null.
     for body in (put, ctx):
-        assert set(body) == {"requested", "entry", "mode", "switch_pending"}, body
+        assert set(body) == {"requested", "entry", "mode", "switch_pending", "version", "source"}, body
 
 
 def test_priorities_switch_the_active_entry(service: Service) -> None:
@@ -96,13 +96,15 @@ def test_priorities_switch_the_active_entry(service: Service) -> None:
     with service.client("viewer") as c:
         got = c.get("/api/v1/priorities").json()
         audit = c.get("/api/v1/audit", params={"action": "switch", "limit": 5}).json()["records"]
-    assert got["source"] == "explicit"
+    assert got["source"] == "rest"
     assert audit[0]["new"] == target["id"] and audit[0]["interface"] == "rest"
     assert service.metric("apo_switches_total", 'interface="rest"') >= 1
 
 
 def test_context_moves_the_weights_towards_its_objective(service: Service) -> None:
     with service.client("operator") as c:
+        # The context smooths from the weights in force (docs/service.md#state): start from uniform ones.
+        assert c.put("/api/v1/priorities", json={"weights": [1, 1, 1, 1, 1, 1]}).status_code == 200
         r = c.post("/api/v1/context", json={"energy_price": "peak"})
         assert r.status_code == 200, r.text
         st = c.get("/api/v1/status").json()
