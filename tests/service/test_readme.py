@@ -65,11 +65,12 @@ def test_opcua_shell_example_runs_as_written(svc: Service) -> None:
     # asyncua's clients get the session timeout they ask for: no warning on each call.
     assert "session timeout" not in r.stderr.lower(), r.stderr
     energy, entry = r.stdout.split()
-    assert float(energy) == pytest.approx(0.4)  # 0.6 / 1.5, the renormalisation the README explains
+    assert float(energy) == pytest.approx(0.6)  # the share written; the README explains the others
     with svc.client("viewer") as c:
         status = c.get("/api/v1/status").json()
     assert entry == status["active"]["entry"]
-    assert status["requested_weights"]["energy"] == pytest.approx(0.4)
+    others = [0.4 * x / 0.9 for x in (0.4, 0.2, 0.1, 0.1, 0.1)]
+    assert list(status["requested_weights"].values()) == pytest.approx([*others[:2], 0.6, *others[2:]])
 
 
 def test_python_example_runs_as_written(svc: Service) -> None:
