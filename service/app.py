@@ -82,7 +82,7 @@ def load_planned(store: PolicyStore, plan: persist.Restore, fallback: Path) -> L
             return store.load(plan.archive)
         except ArchiveError as exc:
             saved = plan.saved.archive_id if plan.saved is not None else "?"
-            plan.lost.append(f"archive {saved}: {plan.archive} fails validation: {exc}")
+            plan.lost.append(("archive", f"archive {saved}: {plan.archive} fails validation: {exc}"))
             plan.archive = fallback
     return store.load(fallback)
 

@@ -64,7 +64,8 @@ class Restore:
 
     saved: SavedState | None
     archive: Path
-    lost: list[str] = field(default_factory=list)
+    lost: list[tuple[str, str]] = field(default_factory=list)
+    """(what, why) for each thing not restored; `what` is archive, pin, priorities or everything."""
     discarded: bool = False
     """the operator asked to start without the saved state (--discard-state)."""
 
@@ -145,10 +146,10 @@ def plan(data_dir: Path, fallback: Path, embedded: Path, restore: bool) -> Resto
     try:
         saved = load(data_dir)
     except ValueError as exc:
-        return Restore(None, fallback, [f"everything: {exc}"])
+        return Restore(None, fallback, [("everything", str(exc))])
     if saved is None:
         return Restore(None, fallback)
     archive = embedded if saved.archive == EMBEDDED else Path(saved.archive)
     if not archive.is_dir():
-        return Restore(saved, fallback, [f"archive {saved.archive_id}: its directory {archive} is gone"])
+        return Restore(saved, fallback, [("archive", f"archive {saved.archive_id}: its directory {archive} is gone")])
     return Restore(saved, archive)

@@ -590,20 +590,25 @@ class Runtime:
         """
         lost = list(plan.lost)
         saved = plan.saved
-        restored: dict[str, Any] = {"archive": self.store.active.archive_id, "path": str(self.store.active.path)}
+        active = self.store.active
+        restored: dict[str, Any] = {"archive": active.archive_id, "path": str(active.path), "run": "stopped"}
         if saved is not None:
-            if saved.archive_id != self.store.active.archive_id and not lost:
-                lost.append(f"archive {saved.archive_id}: {plan.archive} now holds {self.store.active.archive_id}")
-            w = check_weights(saved.weights)
-            source = cast(Source, saved.source)
+            if saved.archive_id != active.archive_id and not any(what == "archive" for what, _ in lost):
+                lost.append(("archive", f"archive {saved.archive_id}: {plan.archive} now holds {active.archive_id}"))
+            try:
+                w = check_weights(saved.weights)
+                source = cast(Source, saved.source)
+            except InputError as exc:
+                lost.append(("priorities", f"priorities {list(saved.weights)}: {exc}"))
+                w, source = self.requested, self.record.source
             self.adapter.start_from(w)
             pinned = None
             if saved.pinned is not None:
-                if saved.pinned in self.store.active.by_id:
+                if saved.pinned in active.by_id:
                     self.store.pin(saved.pinned)
                     pinned = saved.pinned
                 else:
-                    lost.append(f"pin {saved.pinned}: not in archive {self.store.active.archive_id}")
+                    lost.append(("pin", f"pin {saved.pinned}: not in archive {active.archive_id}"))
             self.selection = self._select(w)
             self.stack.reset(self._seed, self.selection.entry.weights)
             self.metrics.set_active_entry(self.selection.id, self.store.active.archive_id)
@@ -632,9 +637,9 @@ class Runtime:
                 self.record.pinned,
             )
         elif lost:
-            for what in lost:
-                self.metrics.state_restore_lost.labels(what=what.split(":", 1)[0].split(" ")[0]).inc()
-            detail = "lost: " + "; ".join(lost) + f"; running archive {self.store.active.archive_id}"
+            for what, _ in lost:
+                self.metrics.state_restore_lost.labels(what=what).inc()
+            detail = "lost: " + "; ".join(why for _, why in lost) + f"; running archive {self.store.active.archive_id}"
             detail += ", stopped until an operator starts it"
             log.error("state not fully restored: %s", detail)
             await self._audit(SYSTEM, "restore_lost", None, restored, detail)

@@ -179,3 +179,27 @@ def test_the_state_file_is_written_before_the_answer(tmp_path: Path, archives: d
         assert not list(svc.data_dir.glob(".state.json.tmp"))
     finally:
         svc.stop()
+
+
+def test_a_change_whose_state_file_cannot_be_written_is_refused(tmp_path: Path, archives: dict[str, Path]) -> None:
+    """Fail closed like the audit: an unsaved change would be reverted by the next restart, so it is not made."""
+    svc = start_service(tmp_path, archives["a"])
+    try:
+        before = get(svc, "/api/v1/priorities")
+        blocker = svc.data_dir / ".state.json.tmp"
+        blocker.mkdir()  # the temporary file cannot be created: the write fails as on a broken disk
+        with svc.client("operator") as c:
+            r = c.put("/api/v1/priorities", json={"weights": W})
+            assert r.status_code == 503, r.text
+            assert "state file not written" in r.json()["detail"]
+            assert r.json()["detail"].endswith("the change was not applied")
+            assert get(svc, "/api/v1/priorities") == before
+            aborted = rows(svc, "aborted")[0]
+            assert aborted["old"] == "priorities" and "state file not written" in aborted["detail"]
+            assert svc.metric("apo_state_save_failures_total") == 1
+            blocker.rmdir()
+            r = c.put("/api/v1/priorities", json={"weights": W})
+            assert r.status_code == 200, r.text
+            assert get(svc, "/api/v1/priorities")["version"] == r.json()["version"]
+    finally:
+        svc.stop()
