@@ -67,9 +67,9 @@ def new_store(settings: Settings) -> PolicyStore:
 
 def restore_plan(settings: Settings) -> persist.Restore:
     """Which archive start-up loads: the one in the state file when there is one, else the configured one."""
-    return persist.plan(
-        settings.data_dir, archive_path(settings), DEFAULT_ARCHIVE, settings.restore_state and settings.persist_state
-    )
+    if not settings.persist_state:  # no state file at all: every start is a first start
+        return persist.Restore(None, archive_path(settings))
+    return persist.plan(settings.data_dir, archive_path(settings), DEFAULT_ARCHIVE, settings.restore_state)
 
 
 def load_planned(store: PolicyStore, plan: persist.Restore, fallback: Path) -> LoadedArchive:

@@ -89,6 +89,7 @@ def test_after_sigkill_the_service_comes_back_on_the_acknowledged_state_stopped(
         assert new["weights"] == pytest.approx(np.array(W) / sum(W))
         assert "stopped until an operator starts it" in restored[0]["detail"]
         assert rows(svc, "restore_lost") == []
+        assert f"--archive {archives['a']} not loaded: restoring the saved archive" in svc.log()
         with svc.client("operator") as c:
             assert c.post("/api/v1/control/start").json()["state"] == "running"
     finally:

@@ -284,3 +284,23 @@ async def test_interleaved_puts_each_get_their_own_result_version_and_audit_row(
         assert newer["old"] == pytest.approx(older["new"])  # each applied on top of the one before
     assert {r["actor"] for r in records} == {"operator-key", "admin-key"}
     assert priorities(service)["version"] == versions[-1]
+
+
+async def test_a_pin_over_opcua_shows_as_source_pin_and_the_weights_return_on_unpin(
+    service: Service, cert: tuple[Path, Path]
+) -> None:
+    w = [0.3, 0.1, 0.1, 0.2, 0.1, 0.2]
+    put(service, w)
+    entry = get(service, "/api/v1/policies")["entries"][0]["id"]
+    async with connect(service, cert, "operator") as c:
+        ns = await c.get_namespace_index(NS_URI)
+        assert await (await node(c, "Optimiser")).call_method(f"{ns}:SelectPolicy", entry) == entry
+    p = priorities(service)
+    assert p["source"] == "pin" and p["pinned"] == entry and p["weights_source"] == "rest"
+    assert weights_of(p) == pytest.approx(w)  # a pin leaves the weights as they were
+    assert rows(service, "pin")[0]["interface"] == "opcua"
+    with service.client("operator") as h:
+        r = h.delete("/api/v1/policies/pin")
+    assert r.status_code == 200 and r.json()["source"] == "rest"
+    p = priorities(service)
+    assert p["source"] == "rest" and p["pinned"] is None and weights_of(p) == pytest.approx(w)
