@@ -175,13 +175,6 @@ def create_app(settings: Settings, store: PolicyStore | None = None, restore: pe
             {"detail": f"{exc}; the change was not applied"}, status_code=503, headers={"Retry-After": "10"}
         )
 
-    @app.exception_handler(persist.PersistError)
-    async def state_unsaved(request: Request, exc: persist.PersistError) -> JSONResponse:
-        # Raised after the audit row, before the change was applied (service/runtime.py).
-        return JSONResponse(
-            {"detail": f"{exc}; the change was not applied"}, status_code=503, headers={"Retry-After": "10"}
-        )
-
     errors.install(app)
     # Pure ASGI middleware only: a BaseHTTPMiddleware reads the body in a task group, which
     # would turn the body guard's 413 into an exception group (and FastAPI's 400).

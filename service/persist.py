@@ -1,7 +1,7 @@
 """The state file: what a restart restores (archive, priorities with their source, context, pin).
 
 Written atomically (temporary file, fsync, rename, fsync of the directory) after a change is
-audited and before it is applied and acknowledged, so an acknowledged change is on disk. The
+audited and applied and before it is acknowledged, so an acknowledged change is on disk. The
 run state is not kept: after a restart the cell is stopped until an operator starts it.
 """
 
@@ -26,7 +26,7 @@ SOURCES = ("rest", "opcua", "ui", "context", "default")
 
 
 class PersistError(RuntimeError):
-    """The state file could not be written; the change it describes must not happen."""
+    """The state file could not be written."""
 
     def __init__(self, reason: str) -> None:
         super().__init__(f"state file not written: {reason}")

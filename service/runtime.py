@@ -324,11 +324,11 @@ class Runtime:
         self.counts["rejected"] += 1
         self.metrics.rejected.labels(interface=interface).inc()
 
-    # Every change is one command: validate, audit, save the state file, then apply, under
+    # Every change is one command: validate, audit, apply, save the state file, answer, under
     # `_changes`, so two commands never interleave between their record and their effect.
     # The answer is built from the record applied (with its version), never read back after
-    # an await. A change whose audit row or state file does not reach the disk raises
-    # AuditUnavailableError or PersistError before anything changed.
+    # an await. A change whose audit row does not reach the disk raises AuditUnavailableError
+    # before anything changed; one whose state file does not is answered with `state_error`.
     async def set_priorities(
         self, weights: Sequence[float], actor: Actor, received: float | None = None
     ) -> dict[str, Any]:
@@ -364,7 +364,7 @@ class Runtime:
         # Explicit weights are now in force: the next context change smooths from them, not from
         # whatever the context rules produced last.
         self.adapter.start_from(w)
-        return self._commit(new, selection, actor, t)
+        return await self._saved(self._commit(new, selection, actor, t), actor)
 
     async def set_context(
         self, context: ProductionContext, actor: Actor, received: float | None = None
@@ -403,7 +403,7 @@ class Runtime:
             detail=f"weights {self.requested.tolist()} -> {w.tolist()}",
         )
         self.adapter = adapter
-        return self._commit(new, selection, actor, t)
+        return await self._saved(self._commit(new, selection, actor, t), actor)
 
     async def pin(self, entry_id: str, actor: Actor, received: float | None = None) -> dict[str, Any]:
         t = received if received is not None else time.monotonic()
@@ -416,7 +416,7 @@ class Runtime:
             new = self.record.next(pinned=entry.id, entry=entry.id)
             await self._record(actor, "pin", self.store.pinned, entry_id, new)
             self.store.pin(entry_id)
-            return self._commit(new, self._select(self.requested), actor, t)
+            return await self._saved(self._commit(new, self._select(self.requested), actor, t), actor)
 
     async def unpin(self, actor: Actor, received: float | None = None) -> dict[str, Any]:
         t = received if received is not None else time.monotonic()
@@ -425,7 +425,7 @@ class Runtime:
             await self._record(actor, "unpin", self.store.pinned, None, new)
             self.store.unpin()
             selection = self._select(self.requested)
-            return self._commit(replace(new, entry=selection.id), selection, actor, t)
+            return await self._saved(self._commit(replace(new, entry=selection.id), selection, actor, t), actor)
 
     async def load_archive(self, path: Path, actor: Actor) -> dict[str, Any]:
         """Validate an archive (in a thread: ONNX loading takes a while), audit, then hot-swap it."""
@@ -449,16 +449,12 @@ class Runtime:
                 archive.archive_id,
                 new,
                 detail=f"{len(archive.entries)} entries from {path}",
-                archive_path=archive.path,
             )
             self.store.activate(prepared)
             self.metrics.archive_version.set(self.store.version)
             selection = self._select(self.requested)
-            return {
-                "archive": archive.archive_id,
-                "entries": len(archive.entries),
-                **self._commit(replace(new, entry=selection.id), selection, actor, time.monotonic()),
-            }
+            result = self._commit(replace(new, entry=selection.id), selection, actor, time.monotonic())
+            return await self._saved({"archive": archive.archive_id, "entries": len(archive.entries), **result}, actor)
 
     async def rollback(self, actor: Actor) -> dict[str, Any]:
         async with self._changes:
@@ -467,17 +463,12 @@ class Runtime:
                 self.reject(actor.interface)
                 raise NothingToRollBackError("no previous archive to roll back to")
             new = self.record.next(archive=history[1].archive_id, pinned=None)  # rollback() clears the pin
-            await self._record(
-                actor, "rollback", history[0].archive_id, history[1].archive_id, new, archive_path=history[1].path
-            )
+            await self._record(actor, "rollback", history[0].archive_id, history[1].archive_id, new)
             archive = self.store.rollback()
             self.metrics.archive_version.set(self.store.version)
             selection = self._select(self.requested)
-            return {
-                "archive": archive.archive_id,
-                "entries": len(archive.entries),
-                **self._commit(replace(new, entry=selection.id), selection, actor, time.monotonic()),
-            }
+            result = self._commit(replace(new, entry=selection.id), selection, actor, time.monotonic())
+            return await self._saved({"archive": archive.archive_id, "entries": len(archive.entries), **result}, actor)
 
     async def control(self, command: ControlCommand, actor: Actor) -> RunState:
         """`run_command`, for callers that need only the resulting state (OPC UA)."""
@@ -541,29 +532,41 @@ class Runtime:
         await self.audit.record(actor.name, actor.role, actor.interface, action, old, new, detail)
 
     async def _record(
-        self,
-        actor: Actor,
-        action: str,
-        old: Any,
-        new: Any,
-        state: CellState,
-        detail: str | None = None,
-        archive_path: Path | None = None,
+        self, actor: Actor, action: str, old: Any, new: Any, state: CellState, detail: str | None = None
     ) -> None:
-        """Audit a change to `state`, then write the state file; both before anything changes."""
+        """Audit a change to `state` (with both versions), before anything changes."""
         note = f"version {self.record.version} -> {state.version}, source {state.in_force}"
         await self._audit(actor, action, old, new, f"{detail}; {note}" if detail else note)
+
+    async def _saved(self, result: dict[str, Any], actor: Actor) -> dict[str, Any]:
+        """Write the record just applied to the state file, before the answer goes out.
+
+        After the apply, not before it: the entry swap at the next tick does not wait for the
+        two fsyncs (~10 ms here), so switch latency is what it was. The caller still holds the
+        lock, so the file follows the versions in order. A failed write leaves the change in
+        force (it is audited) and says so: `state_error` in the answer, a CRITICAL line, an audit
+        row and apo_state_save_failures_total; the next change that saves writes the whole record.
+        """
+        error = await self._save()
+        if error is None:
+            return result
+        message = f"{error}; the change is in force but a restart would not restore it"
+        log.critical("%s (version %d, by %s)", message, self.record.version, actor.name)
+        with contextlib.suppress(AuditUnavailableError):
+            await self._audit(actor, "state_unsaved", None, self.record.version, detail=message)
+        return {**result, "state_error": message}
+
+    async def _save(self) -> str | None:
+        """The current record to DATA_DIR/state.json; the error when it could not be written."""
         if not self.settings.persist_state:
-            return
-        ref = persist.archive_ref(archive_path or self.store.active.path, self.embedded)
+            return None
+        ref = persist.archive_ref(self.store.active.path, self.embedded)
         try:
-            await asyncio.to_thread(persist.save, self.settings.data_dir, state, ref)
+            await asyncio.to_thread(persist.save, self.settings.data_dir, self.record, ref)
         except persist.PersistError as exc:
             self.metrics.state_save_failures.inc()
-            log.critical("%s by %s not applied: %s", action, actor.name, exc)
-            with contextlib.suppress(AuditUnavailableError):
-                await self._audit(actor, "aborted", action, None, detail=f"{exc}; the change was not applied")
-            raise
+            return str(exc)
+        return None
 
     def _commit(self, state: CellState, selection: Selection, actor: Actor, received: float) -> dict[str, Any]:
         """Apply an audited record and its selection; no await, so nothing interleaves."""
@@ -645,9 +648,10 @@ class Runtime:
             await self._audit(SYSTEM, "restore_lost", None, restored, detail)
         elif plan.discarded:
             await self._audit(SYSTEM, "restore_discarded", None, restored, "saved state discarded on request")
-        if self.settings.persist_state and (saved is not None or plan.discarded or lost):
-            ref = persist.archive_ref(self.store.active.path, self.embedded)
-            await asyncio.to_thread(persist.save, self.settings.data_dir, self.record, ref)
+        if saved is not None or plan.discarded or lost:
+            error = await self._save()
+            if error is not None:
+                log.critical("%s; a restart would come back on the state before this one", error)
         self.restored = saved is not None or bool(lost) or plan.discarded
 
     # --- the loop ------------------------------------------------------------------

@@ -45,6 +45,9 @@ class SwitchResult(BaseModel):
     switch_pending: bool
     version: int = Field(description="version of the state record after the change")
     source: Source
+    state_error: str | None = Field(
+        None, description="set when the change is in force but the state file could not be written"
+    )
     archive: str | None = None
     entries: int | None = None
 

@@ -182,25 +182,27 @@ def test_the_state_file_is_written_before_the_answer(tmp_path: Path, archives: d
         svc.stop()
 
 
-def test_a_change_whose_state_file_cannot_be_written_is_refused(tmp_path: Path, archives: dict[str, Path]) -> None:
-    """Fail closed like the audit: an unsaved change would be reverted by the next restart, so it is not made."""
+def test_a_change_whose_state_file_cannot_be_written_says_so(tmp_path: Path, archives: dict[str, Path]) -> None:
+    """The change is audited and in force; the answer, the log, the audit and a metric say a restart would lose it."""
     svc = start_service(tmp_path, archives["a"])
     try:
-        before = get(svc, "/api/v1/priorities")
         blocker = svc.data_dir / ".state.json.tmp"
         blocker.mkdir()  # the temporary file cannot be created: the write fails as on a broken disk
         with svc.client("operator") as c:
             r = c.put("/api/v1/priorities", json={"weights": W})
-            assert r.status_code == 503, r.text
-            assert "state file not written" in r.json()["detail"]
-            assert r.json()["detail"].endswith("the change was not applied")
-            assert get(svc, "/api/v1/priorities") == before
-            aborted = rows(svc, "aborted")[0]
-            assert aborted["old"] == "priorities" and "state file not written" in aborted["detail"]
-            assert svc.metric("apo_state_save_failures_total") == 1
-            blocker.rmdir()
-            r = c.put("/api/v1/priorities", json={"weights": W})
             assert r.status_code == 200, r.text
-            assert get(svc, "/api/v1/priorities")["version"] == r.json()["version"]
+            assert "state file not written" in r.json()["state_error"]
+            assert r.json()["state_error"].endswith("the change is in force but a restart would not restore it")
+            p = get(svc, "/api/v1/priorities")
+            assert weights(p) == pytest.approx(np.array(W) / sum(W)) and p["version"] == r.json()["version"]
+            row = rows(svc, "state_unsaved")[0]
+            assert row["new"] == r.json()["version"] and "state file not written" in row["detail"]
+            assert svc.metric("apo_state_save_failures_total") == 1
+            assert "a restart would not restore it" in svc.log()
+            blocker.rmdir()
+            r = c.put("/api/v1/priorities", json={"weights": W[::-1]})
+            assert r.status_code == 200 and "state_error" not in r.json(), r.text
+        saved = json.loads((svc.data_dir / "state.json").read_text())
+        assert saved["version"] == r.json()["version"]  # the next change writes the whole record
     finally:
         svc.stop()
