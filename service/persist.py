@@ -74,8 +74,11 @@ def state_path(data_dir: Path) -> Path:
     return data_dir / STATE_FILE
 
 
-def archive_ref(path: Path, embedded: Path) -> str:
-    return EMBEDDED if path.resolve() == embedded.resolve() else str(path.resolve())
+def archive_ref(path: Path, embedded: Path | None) -> str:
+    """How the state file names an archive directory: EMBEDDED for the embedded one, else its path."""
+    if embedded is not None and path.resolve() == embedded.resolve():
+        return EMBEDDED
+    return str(path.resolve())
 
 
 def save(data_dir: Path, state: CellState, archive: str) -> None:

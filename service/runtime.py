@@ -208,8 +208,8 @@ class Runtime:
         self.stack = DeployedPolicy(self.cell)
         self._guard = _GuardedPolicy(scripted_action())
         self.adapter = _Smoother()
-        #: the embedded default archive (named so in the state file); None: no embedded archive.
-        self.embedded = embedded or Path("/nonexistent")
+        #: the embedded default archive (named so in the state file, since its path moves with an upgrade).
+        self.embedded = embedded
         uniform = np.full(layout.N_OBJECTIVES, 1.0 / layout.N_OBJECTIVES)
         self.selection: Selection = store.select(uniform)
         # The one record of what the cell runs and why (service/state.py); replaced on every change.
@@ -351,7 +351,12 @@ class Runtime:
         t = received if received is not None else time.monotonic()
         async with self._changes:
             try:
-                w = check_weights(rebalance(check_weight_share(self.requested, index, value), index))
+                # The value by the rule for one weight (against ones, so the others cannot make it
+                # "all zero": rebalance gives them equal shares then), the result by the vector's rule.
+                check_weight_share(np.ones(layout.N_OBJECTIVES), index, value)
+                w = self.requested
+                w[index] = float(value)
+                w = check_weights(rebalance(w, index))
             except InputError:
                 self.reject(actor.interface)
                 raise

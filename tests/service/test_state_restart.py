@@ -206,3 +206,23 @@ def test_a_change_whose_state_file_cannot_be_written_says_so(tmp_path: Path, arc
         assert saved["version"] == r.json()["version"]  # the next change writes the whole record
     finally:
         svc.stop()
+
+
+def test_the_embedded_archive_is_restored_by_name(tmp_path: Path) -> None:
+    """No --archive: the state file names the embedded archive `embedded`, and the restart finds it."""
+    from service.app import DEFAULT_ARCHIVE
+
+    svc = start_service(tmp_path, None)
+    try:
+        with svc.client("operator") as c:
+            assert c.put("/api/v1/priorities", json={"weights": W}).status_code == 200
+    finally:
+        svc.stop(signal.SIGKILL)
+    assert json.loads((tmp_path / "data" / "state.json").read_text())["archive"] == "embedded"
+    svc = start_service(tmp_path, None)
+    try:
+        assert Path(get(svc, "/api/v1/status")["archive"]["path"]).resolve() == DEFAULT_ARCHIVE.resolve()
+        assert weights(get(svc, "/api/v1/priorities")) == pytest.approx(np.array(W) / sum(W))
+        assert rows(svc, "restored")[0]["new"]["source"] == "rest"
+    finally:
+        svc.stop()

@@ -304,3 +304,16 @@ async def test_a_pin_over_opcua_shows_as_source_pin_and_the_weights_return_on_un
     assert r.status_code == 200 and r.json()["source"] == "rest"
     p = priorities(service)
     assert p["source"] == "rest" and p["pinned"] is None and weights_of(p) == pytest.approx(w)
+
+
+async def test_a_share_write_over_a_corner_gives_the_others_equal_shares(
+    service: Service, cert: tuple[Path, Path]
+) -> None:
+    put(service, [1.0, 0, 0, 0, 0, 0])
+    async with connect(service, cert, "operator") as c:
+        throughput = await node(c, "Optimiser", "Priorities", "Throughput")
+        await throughput.write_value(double(0.4))
+        assert weights_of(priorities(service)) == pytest.approx([0.4] + [0.12] * 5)
+        put(service, [1.0, 0, 0, 0, 0, 0])
+        await throughput.write_value(double(0.0))  # not "all zero": the other five share the whole
+        assert weights_of(priorities(service)) == pytest.approx([0.0] + [0.2] * 5)
