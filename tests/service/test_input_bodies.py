@@ -86,8 +86,9 @@ def unchanged(service: Service) -> Iterator[None]:
     before, m = state(service), missed(service)
     yield
     service.wait_ticks(5)
-    assert state(service) == before
+    # Read the counter first: the burst of reads that state() makes is not the test's input.
     assert missed(service) == m
+    assert state(service) == before
 
 
 @pytest.mark.parametrize(
