@@ -19,9 +19,12 @@ from pydantic import ValidationError
 from policy_store import ProductionContext
 from sim_client import layout
 
-#: A weight is a share of the whole: each lies in [0, 1] (REST normalises the vector to sum 1,
-#: OPC UA shows each normalised share on its own node). The bound also keeps the sum finite.
-MAX_WEIGHT = 1.0
+#: A vector of weights is relative (REST, SetPriorities, the Weights node): it is normalised
+#: to sum 1, so [3, 1, 1, 2, 1, 2] is as good as its shares, which is what an MES sends. Each
+#: element is bounded so that the sum stays finite ([1e308] * 6 overflowed it).
+MAX_WEIGHT = 1e6
+#: One objective's node holds a share of the whole: [0, 1].
+MAX_SHARE = 1.0
 
 
 class Kind(StrEnum):
@@ -90,7 +93,7 @@ class InputError(ValueError):
 
 
 def check_weights(weights: Sequence[float] | NDArray[np.floating]) -> NDArray[np.float64]:
-    """Six finite weights in [0, 1], not all zero; returns them normalised to sum 1."""
+    """Six finite weights in [0, MAX_WEIGHT], not all zero; returns them normalised to sum 1."""
     n = layout.N_OBJECTIVES
     if isinstance(weights, str | bytes) or not hasattr(weights, "__len__"):
         raise InputError(f"weights must be a list of {n} numbers", Kind.type, "weights")
@@ -110,7 +113,7 @@ def check_weights(weights: Sequence[float] | NDArray[np.floating]) -> NDArray[np
     if np.any(w > MAX_WEIGHT):
         bad = [layout.OBJECTIVES[i] for i in np.flatnonzero(w > MAX_WEIGHT)]
         raise InputError(
-            f"weights must each be at most {MAX_WEIGHT:g} (shares of the whole); too large: {', '.join(bad)}",
+            f"weights must each be at most {MAX_WEIGHT:g} (they are relative); too large: {', '.join(bad)}",
             Kind.out_of_range,
             "weights",
         )
@@ -127,8 +130,7 @@ def check_weights(weights: Sequence[float] | NDArray[np.floating]) -> NDArray[np
 def check_weight_share(current: NDArray[np.float64], index: int, value: Any) -> NDArray[np.float64]:
     """`current` with one objective's share set to `value` (an OPC UA node write), checked.
 
-    The value obeys the same rule as each element of a REST vector; the result is the
-    vector the runtime will normalise.
+    The value is a share, in [0, 1]; the result is the vector the runtime will normalise.
     """
     field = layout.OBJECTIVES[index]
     if isinstance(value, bool) or not isinstance(value, int | float):
@@ -136,8 +138,8 @@ def check_weight_share(current: NDArray[np.float64], index: int, value: Any) -> 
     v = float(value)
     if not math.isfinite(v):
         raise InputError(f"{field} must be finite (no NaN or infinity)", Kind.not_finite, field)
-    if not 0.0 <= v <= MAX_WEIGHT:
-        raise InputError(f"{field} must lie in [0, {MAX_WEIGHT:g}], got {v:g}", Kind.out_of_range, field)
+    if not 0.0 <= v <= MAX_SHARE:
+        raise InputError(f"{field} must lie in [0, {MAX_SHARE:g}], got {v:g}", Kind.out_of_range, field)
     w = np.array(current, dtype=np.float64)
     w[index] = v
     check_weights(w)

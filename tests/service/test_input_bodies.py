@@ -173,7 +173,7 @@ def no_nan(text: str) -> dict:
     ("path", "body", "field", "kind"),
     [
         ("/api/v1/priorities", '{"weights": [1e308, 1e308, 1e308, 1e308, 1e308, 1e308]}', "weights", "out_of_range"),
-        ("/api/v1/priorities", '{"weights": [2, 0, 0, 0, 0, 0]}', "weights", "out_of_range"),
+        ("/api/v1/priorities", '{"weights": [2e6, 0, 0, 0, 0, 0]}', "weights", "out_of_range"),
         ("/api/v1/priorities", '{"weights": [NaN, 0, 0, 0, 0, 1]}', "weights", "not_finite"),
         ("/api/v1/priorities", '{"weights": [1, 1, 1, 1, 1, 1], "wieghts": [1]}', "wieghts", "unknown_field"),
         ("/api/v1/priorities", '{"wieghts": [1, 1, 1, 1, 1, 1]}', "wieghts", "unknown_field"),

@@ -34,7 +34,7 @@ async def test_set_priorities_method_refuses_shares_above_1(service: Service, cl
         with pytest.raises(ua.uaerrors.BadOutOfRange):
             await pri.call_method(f"{ns}:SetPriorities", [1e308] * 6)
         with pytest.raises(ua.uaerrors.BadOutOfRange):
-            await pri.call_method(f"{ns}:SetPriorities", [2.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+            await pri.call_method(f"{ns}:SetPriorities", [2e6, 0.0, 0.0, 0.0, 0.0, 0.0])
     assert rest_status(service)["requested_weights"] == before
 
 
