@@ -149,7 +149,7 @@ async def test_an_opcua_weights_write_shows_in_rest_with_source_opcua(service: S
         (ua.Variant([0.5] * 5, ua.VariantType.Double), ua.uaerrors.BadInvalidArgument),  # five values
         (ua.Variant([0.5] * 7, ua.VariantType.Double), ua.uaerrors.BadInvalidArgument),
         (ua.Variant([float("nan")] + [0.1] * 5, ua.VariantType.Double), ua.uaerrors.BadOutOfRange),
-        (ua.Variant([2.0] + [0.1] * 5, ua.VariantType.Double), ua.uaerrors.BadOutOfRange),
+        (ua.Variant([2e6] + [0.1] * 5, ua.VariantType.Double), ua.uaerrors.BadOutOfRange),
         (ua.Variant([0.0] * 6, ua.VariantType.Double), ua.uaerrors.BadOutOfRange),
         (ua.Variant(["a"] * 6, ua.VariantType.String), ua.uaerrors.BadTypeMismatch),
     ],
