@@ -57,8 +57,12 @@ BELT_DECEL: Final = 0.5  # m/s^2, the belt's ramp
 HOLD_MARGIN: Final = 0.03  # m
 #: Extra time the approach point is placed downstream of the predicted meeting point, s.
 APPROACH_MARGIN: Final = 0.15
-#: Vertical acceleration of the descent onto a part at full speed, m/s^2.
-DESCEND_ACCEL: Final = 3.0
+#: Vertical acceleration of the descent onto a part at full speed, m/s^2. At 3.0 a
+#: descent at speed 0.95 onto a belt running at 0.35 m/s asked for more braking than
+#: the joints give while they also track the belt: the set point went 14 mm below the
+#: grasp height and the finger tips hit the belt (seed 70008). 2.0 keeps every descent
+#: of that set point within 0.3 mm of the grasp height over 10 seeds.
+DESCEND_ACCEL: Final = 2.0
 #: Proportional gain of the conveyor-tracking servo, 1/s.
 TRACK_GAIN: Final = 6.0
 #: A part with another tracked part closer than this (centre to centre, m) is not

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import mujoco
 import numpy as np
 import pytest
@@ -138,3 +140,27 @@ def test_a_part_turned_under_the_descending_jaws_is_re_picked_not_pressed(seed: 
     assert turned is not None, "the scripted controller never descended onto a part"
     assert cell.kpi.collisions == 0, cell.kpi.collision_kinds
     assert cell.parts[turned].state == "placed", cell.parts[turned].state
+
+
+def test_a_fast_descent_onto_a_moving_belt_stops_at_the_grasp_height() -> None:
+    # The default archive's fastest constant set point (speed 0.95, belt 0.35 m/s) on
+    # seed 70008: a descent profile at 3 m/s^2 asked for more deceleration than the
+    # joints give while they also track the belt; the set point overshot the grasp
+    # height by 14 mm and the finger tips hit the belt at 132 N.
+    fast = np.array([0.8464, -0.4736, 0.2265, -0.9922, -0.2951])
+    cell = Cell(CellConfig())
+    cell.reset(70008)
+    lowest = math.inf
+    descents = 0
+    for _ in range(1400):
+        tick = cell.step(fast)
+        job = cell.controller.job
+        if cell.controller.phase in ("descend", "grasp") and job is not None:
+            descents += cell.controller.ticks_in_phase == 0 and cell.controller.phase == "descend"
+            z = kin.forward(cell.interp.pos)[2, 3]
+            lowest = min(lowest, z - cell.controller.grasp_z(job.dims[2]))
+        if tick.terminated or tick.truncated:
+            break
+    assert descents >= 10
+    assert lowest > -0.002, f"the set point went {-lowest * 1000:.1f} mm below the grasp height"
+    assert cell.kpi.collisions == 0, cell.kpi.collision_kinds
