@@ -107,6 +107,70 @@ def run(
         console.print(f"wrote {json_path}")
 
 
+@app.command("sweep")
+def sweep_cmd(
+    points: Annotated[
+        int, typer.Option(min=1, help="Latin-hypercube set points over [-1, 1]^5 (plus the scripted one).")
+    ] = 40,
+    seeds: Annotated[int, typer.Option(min=1, help="Episodes per set point (seeds S .. S+M-1).")] = 6,
+    seed: Annotated[int, typer.Option(help="First episode seed.")] = 90000,
+    design_seed: Annotated[int, typer.Option(help="Seed of the Latin hypercube.")] = 0,
+    workers: Annotated[int, typer.Option(min=1, help="Worker processes.")] = 2,
+    json_path: Annotated[Path | None, typer.Option("--json", help="Write every collision event here.")] = None,
+) -> None:
+    """Constant set points x seeds with the person on: collisions by kind and by controller phase."""
+    from dataclasses import asdict
+
+    from sim_client.sweep import set_points, sweep, tally
+
+    actions = set_points(points, design_seed)
+    seed_list = list(range(seed, seed + seeds))
+    t0 = time.perf_counter()
+    results = sweep(actions, seed_list, workers)
+    wall = time.perf_counter() - t0
+    events = [c for r in results for c in r.collisions]
+    bad = {(r.point, r.seed) for r in results if r.collisions}
+    console.print(
+        f"{len(actions)} set points x {len(seed_list)} seeds ({seed}..{seed_list[-1]}), design seed {design_seed}: "
+        f"{len(events)} collisions in {len(bad)} of {len(results)} episodes, "
+        f"{sum(r.placed for r in results)} parts placed, {wall:.0f} s"
+    )
+    counts = tally(results)
+    table = Table(title="collisions by kind and phase")
+    for col in ("kind @ phase", "events"):
+        table.add_column(col, justify="right")
+    for key, n in counts["kind_phase"].most_common():
+        table.add_row(key, str(n))
+    console.print(table)
+    detail = Table(title="each collision (reproduce: point's action, seed)")
+    for col in ("point", "seed", "t s", "kind", "phase", "phases before", "tcp z m", "action"):
+        detail.add_column(col)
+    for c in events:
+        detail.add_row(
+            str(c.point),
+            str(c.seed),
+            f"{c.t:.2f}",
+            c.kind,
+            c.phase,
+            ">".join(c.before),
+            f"{c.tcp_z:.3f}",
+            "[" + ", ".join(f"{v:+.3f}" for v in c.action) + "]",
+        )
+    console.print(detail)
+    if json_path is not None:
+        payload = {
+            "points": len(actions),
+            "seeds": seed_list,
+            "design_seed": design_seed,
+            "episodes": len(results),
+            "collisions": [asdict(c) for c in events],
+            "by_kind": dict(counts["kind"]),
+            "by_phase": dict(counts["phase"]),
+        }
+        json_path.write_text(json.dumps(payload, indent=2))
+        console.print(f"wrote {json_path}")
+
+
 @app.command("bench")
 def bench(
     episodes: Annotated[int, typer.Option(min=1, help="Scripted episodes to time.")] = 3,
