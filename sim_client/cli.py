@@ -116,6 +116,9 @@ def sweep_cmd(
     seed: Annotated[int, typer.Option(help="First episode seed.")] = 90000,
     design_seed: Annotated[int, typer.Option(help="Seed of the Latin hypercube.")] = 0,
     workers: Annotated[int, typer.Option(min=1, help="Worker processes.")] = 2,
+    slow_near_people: Annotated[
+        bool, typer.Option(help="Each set point drops to the slowest speed while a person is within 1.5 m.")
+    ] = False,
     json_path: Annotated[Path | None, typer.Option("--json", help="Write every collision event here.")] = None,
 ) -> None:
     """Constant set points x seeds with the person on: collisions by kind and by controller phase."""
@@ -126,14 +129,17 @@ def sweep_cmd(
     actions = set_points(points, design_seed)
     seed_list = list(range(seed, seed + seeds))
     t0 = time.perf_counter()
-    results = sweep(actions, seed_list, workers)
+    results = sweep(actions, seed_list, workers, slow_near_people=slow_near_people)
     wall = time.perf_counter() - t0
     events = [c for r in results for c in r.collisions]
     bad = {(r.point, r.seed) for r in results if r.collisions}
+    mode = " (slow near people)" if slow_near_people else ""
+    detours = sum(r.detour_ticks for r in results)
     console.print(
-        f"{len(actions)} set points x {len(seed_list)} seeds ({seed}..{seed_list[-1]}), design seed {design_seed}: "
-        f"{len(events)} collisions in {len(bad)} of {len(results)} episodes, "
-        f"{sum(r.placed for r in results)} parts placed, {wall:.0f} s"
+        f"{len(actions)} set points{mode} x {len(seed_list)} seeds ({seed}..{seed_list[-1]}), "
+        f"design seed {design_seed}: {len(events)} collisions in {len(bad)} of {len(results)} episodes, "
+        f"{sum(r.placed for r in results)} parts placed, transit detours in "
+        f"{sum(1 for r in results if r.detour_ticks)} episodes ({detours} ticks), {wall:.0f} s"
     )
     counts = tally(results)
     table = Table(title="collisions by kind and phase")
@@ -162,6 +168,7 @@ def sweep_cmd(
             "points": len(actions),
             "seeds": seed_list,
             "design_seed": design_seed,
+            "slow_near_people": slow_near_people,
             "episodes": len(results),
             "collisions": [asdict(c) for c in events],
             "by_kind": dict(counts["kind"]),

@@ -83,6 +83,27 @@ YAW_REPLAN: Final = math.radians(5.0)
 #: catches up faster than the tracking servo chasing it at hover height.
 OFF_REPLAN: Final = 0.08
 
+#: Transit floor. A joint-space move is not a straight line for the TCP: between two
+#: hover points its path sags, and a move re-planned while the arm still carries the
+#: momentum of the last one (an approach given up at 1 m/s, then the ready pose or the
+#: next approach) bends much further. Seed 505 of the slow-near-people policy swept the
+#: finger tips 10 mm over the belt and through a part that way (part_force). So every
+#: position move of the phases that carry nothing and touch nothing is checked before
+#: it is sent: over the belt or a station, the finger tips must stay TRANSIT_MARGIN
+#: above the tallest part there, except within TRANSIT_END_XY of the move's start or
+#: end (where the arm rises or sets down vertically), and there no lower than both
+#: ends. A move that would dip is replaced by one to the transit height above its
+#: target, or else by a vertical rise from where the arm is; it is tried again every
+#: tick, so the arm rises first, crosses high and goes down over its target.
+TRANSIT_PHASES: Final = ("idle", "approach", "retreat")
+TRANSIT_MARGIN: Final = 0.02
+TRANSIT_END_XY: Final = 0.02
+TRANSIT_TOL: Final = 0.003
+#: How far a detour rises above the floor, m (room for the sag of the move after it).
+TRANSIT_RISE: Final = 0.03
+#: Horizontal reach of the open fingers around the TCP, m (for what is under them).
+FINGER_REACH: Final = 0.06
+
 
 @dataclass
 class Settings:
@@ -197,6 +218,8 @@ class PickPlaceController:
         self._phase_speed: Vec | None = None
         self._speed_phase = ""
         self._scale = 1.0
+        self.detour = False  # the last move was a transit detour, not the phase's own target
+        self.detours = 0  # ticks on a transit detour this episode (for the collision sweep)
 
     # --- kinematic helpers -------------------------------------------------------
     def _ik(self, pos: Vec, yaw: float, q_ref: Vec) -> Vec:
@@ -319,18 +342,36 @@ class PickPlaceController:
         if self.phase == "stopped":
             self.phase = self.stopped_from or "idle"
             self.stopped_from = None
-        before = self.phase
+        before, job_before = self.phase, self.job
         try:
             cmd = self._step(s, cfg, interp, ev)
         except ValueError:
             # A target out of reach: drop this attempt; the part stays eligible while
             # it is inside the pick window.
             cmd = self._abort(s)
-        self._q_last = cmd.q_target
         self.ticks_in_phase = 0 if self.phase != before else self.ticks_in_phase + 1
         cmd.belt_hold = self.holding = self._belt_hold(s)
         cmd.settings = self.in_force(cfg)
+        if (self.phase != before or self.job is not job_before) and not cmd.velocity_mode:
+            self._start_move(interp)
+        self.detour = False
+        if cmd.phase in TRANSIT_PHASES and not cmd.velocity_mode:
+            cmd = self._transit(cmd, s, interp)
+        self._q_last = cmd.q_target
         return cmd, ev
+
+    @staticmethod
+    def _start_move(interp: JointInterpolator) -> None:
+        """A new move (a new phase or a new part) starts from how the arm really moves.
+
+        Under the safety filter's speed override the set point keeps the velocity of its
+        path in path time (real velocity / rate): at a rate of 0.015 an arm creeping at
+        3 mm/s carried 1.8 rad/s of base rotation, and a move re-planned from that state
+        (a new approach, an abort to the ready pose) swept the hand 0.3 m downstream and
+        80 mm down at full speed the moment the person left (seed 505, a part pressed into
+        the belt). The override then applies to the new path as to any other.
+        """
+        interp.rebase(1.0)
 
     def _abort(self, s: Sensed) -> Command:
         """The one way out of a pick: forget the job, open the jaws, go back to the ready pose."""
@@ -338,6 +379,71 @@ class PickPlaceController:
         self.phase = "idle"
         self.jaw_target = OPEN_WIDTH
         return self._goto(self.q_ready, s)
+
+    # --- transit floor -----------------------------------------------------------
+    def _obstacle_top(self, xy: Vec, s: Sensed) -> Vec:
+        """Height of the tallest thing the open fingers could meet at each (x, y); -inf over the floor."""
+        top = np.full(len(xy), -np.inf)
+        x, y = xy[:, 0], xy[:, 1]
+        belt = (np.abs(x - specs.BELT_X) <= specs.BELT_HALF_WIDTH + FINGER_REACH) & (
+            (y >= specs.BELT_Y_START - FINGER_REACH) & (y <= specs.BELT_Y_END + FINGER_REACH)
+        )
+        tallest = max((float(t.dims[2]) for t in s.tracks.values()), default=0.0)
+        top[belt] = tallest
+        half = specs.TABLE_HALF + FINGER_REACH
+        for st, (cx, cy) in specs.STATION_XY.items():
+            on = (np.abs(x - cx) <= half) & (np.abs(y - cy) <= half)
+            top[on] = np.maximum(top[on], self.station_height[st])
+        return top
+
+    def _shortfall(self, q_target: Vec, s: Sensed, interp: JointInterpolator, speed: Vec) -> tuple[float, Vec]:
+        """How far (m) the move to q_target would take the TCP below the transit floor, and its end point."""
+        path = kin.tcp_positions(interp.probe_path(q_target, np.zeros(6), speed))
+        start, end = path[0], path[-1]
+        floor = self._obstacle_top(path[:, :2], s) + FINGER_TIP + TRANSIT_MARGIN
+        near = (np.hypot(*(path[:, :2] - start[:2]).T) < TRANSIT_END_XY) | (
+            np.hypot(*(path[:, :2] - end[:2]).T) < TRANSIT_END_XY
+        )
+        floor[near] = np.minimum(floor[near], min(float(start[2]), float(end[2])))
+        return float(np.max(floor - path[:, 2])) - TRANSIT_TOL, end
+
+    def _transit(self, cmd: Command, s: Sensed, interp: JointInterpolator) -> Command:
+        """The move as commanded if it keeps above the transit floor, else a detour (see TRANSIT_PHASES)."""
+        if np.allclose(cmd.q_target, s.q_setpoint, atol=1e-6) and not np.any(s.qd_setpoint):
+            return cmd  # holding still
+        assert cmd.settings is not None
+        speed = cmd.settings.speed
+        short, end = self._shortfall(cmd.q_target, s, interp, speed)
+        if short <= 0.0:
+            return cmd
+        pose = kin.forward(cmd.q_target)
+        yaw = math.atan2(pose[1, 0], pose[0, 0])  # the jaws' yaw at the target (tool down)
+        here = kin.tcp_positions(s.q_setpoint)[0]
+        candidates = []
+        for xy, z0 in ((end[:2], float(end[2])), (here[:2], float(here[2]))):
+            floor = float(self._obstacle_top(xy[None, :], s)[0]) + FINGER_TIP + TRANSIT_MARGIN
+            z = max(z0, floor + TRANSIT_RISE) if xy is end[:2] else max(z0, floor) + TRANSIT_RISE
+            candidates.append(np.array([xy[0], xy[1], z]))
+        targets: list[Vec] = []
+        for pos in candidates:
+            try:
+                targets.append(self._ik(pos, yaw, cmd.q_target))
+            except ValueError:
+                continue
+        if np.any(s.qd_setpoint):
+            # Last, the move the arm is making: a target given up at speed (an aborted
+            # approach) is better finished than reversed at full momentum.
+            targets.append(self._q_last)
+        best, best_short = cmd.q_target, short
+        for q in targets:
+            sh, _ = self._shortfall(q, s, interp, speed)
+            if sh < best_short:
+                best, best_short = q, sh
+            if sh <= 0.0:
+                break
+        self.detour = best is not cmd.q_target
+        self.detours += int(self.detour)
+        return replace(cmd, q_target=best, qd_target=np.zeros(6))
 
     def _belt_hold(self, s: Sensed) -> bool:
         """Line-stop logic: hold the belt while an untaken part would run out of the window.
@@ -467,7 +573,9 @@ class PickPlaceController:
         err_z = abs(float(s.tcp_pos[2]) - z)
         if self.phase == "approach":
             upstream = float(s.tcp_pos[1]) - y
-            settled = remaining < 2 * self.ctrl_dt  # the wrist has turned to the part's yaw too
+            # The wrist has turned to the part's yaw too, and the arm is on the approach's
+            # own target, not on a transit detour above it.
+            settled = remaining < 2 * self.ctrl_dt and not self.detour
             if settled and upstream < s.belt_speed / TRACK_GAIN + 0.005 and abs(float(s.tcp_pos[0]) - x) < 0.015:
                 self.phase = "descend"
         elif self.phase == "descend" and job.z_progress >= job.z_dur and err_xy < ALIGN_TOL and err_z < 0.002:

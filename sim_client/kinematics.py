@@ -60,6 +60,23 @@ def forward(q: NDArray[np.float64], tcp: bool = True) -> Mat:
     return t
 
 
+def tcp_positions(qs: NDArray[np.float64]) -> NDArray[np.float64]:
+    """TCP positions (n, 3) in the base frame for n joint vectors (n, 6): `forward` in one batch."""
+    qs = np.atleast_2d(np.asarray(qs, dtype=np.float64))
+    n = len(qs)
+    t = np.broadcast_to(np.eye(4), (n, 4, 4)).copy()
+    for i in range(6):
+        ct, st = np.cos(qs[:, i]), np.sin(qs[:, i])
+        ca, sa = math.cos(DH_ALPHA[i]), math.sin(DH_ALPHA[i])
+        link = np.zeros((n, 4, 4))
+        link[:, 0, 0], link[:, 0, 1], link[:, 0, 2], link[:, 0, 3] = ct, -st * ca, st * sa, DH_A[i] * ct
+        link[:, 1, 0], link[:, 1, 1], link[:, 1, 2], link[:, 1, 3] = st, ct * ca, -ct * sa, DH_A[i] * st
+        link[:, 2, 1], link[:, 2, 2], link[:, 2, 3] = sa, ca, DH_D[i]
+        link[:, 3, 3] = 1.0
+        t = t @ link
+    return t[:, :3, 3] + TCP_OFFSET * t[:, :3, 2]
+
+
 def _tz(d: float) -> Mat:
     t = np.eye(4)
     t[2, 3] = d

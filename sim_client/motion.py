@@ -105,6 +105,19 @@ class JointInterpolator:
         r = self._rate_for_planning()
         return self._calculate(target_pos, np.asarray(target_vel) / r, speed, self._probe, False) / r
 
+    def probe_path(self, target_pos: Vec, target_vel: Vec, speed: Vec, n: int = 12) -> Vec:
+        """Joint positions (n, dof) along the trajectory `plan` would make now, without committing to it.
+
+        Evenly spaced in path time from the current set point to the target; the
+        speed override changes how fast the arm goes along this path, not the path.
+        """
+        r = self._rate_for_planning()
+        duration = self._calculate(target_pos, np.asarray(target_vel) / r, speed, self._probe, False)
+        if duration <= 0.0:
+            return np.array([self.pos])
+        at = self._probe.at_time
+        return np.array([at(t)[0] for t in np.linspace(0.0, duration, n).tolist()])
+
     def cap_rate(self, cap: Vec, horizon: float) -> None:
         """Set the override so that no joint's real velocity exceeds cap over the next `horizon` s.
 

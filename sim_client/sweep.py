@@ -50,6 +50,7 @@ class EpisodeSummary:
     seed: int
     placed: int
     collisions: tuple[Collision, ...]
+    detour_ticks: int = 0  # ticks the controller's transit floor replaced a move
 
 
 def latin_hypercube(n: int, dims: int, rng: np.random.Generator) -> NDArray[np.float32]:
@@ -64,18 +65,38 @@ def set_points(n: int, seed: int = 0) -> NDArray[np.float32]:
     return np.vstack([scripted_action()[None, :], lhs])
 
 
+#: The person radius (m) inside which a "slow near people" policy drops its speed.
+SLOW_RADIUS = 1.5
+_PERSON = layout.OBSERVATION.slice("person_radius")
+_SPEED = layout.ACTION.names.index("speed")
+
+
 class _Constant:
-    def __init__(self, action: NDArray[np.float32]) -> None:
+    """A constant set point; with `slow_near_people`, the slowest speed while anyone is within 1.5 m.
+
+    The switching variant is the simplest state-dependent policy a learner finds (it
+    slows down near the person), and the one whose speed change in mid-move found the
+    controller's re-plan under the speed override (seed 505 of tests/sim_client/test_objectives.py).
+    """
+
+    def __init__(self, action: NDArray[np.float32], slow_near_people: bool = False) -> None:
         self.action = np.asarray(action, dtype=np.float32)
+        self.slow = self.action.copy()
+        self.slow[_SPEED] = -1.0
+        self.switching = slow_near_people
 
     def act(self, obs: NDArray[np.float32]) -> NDArray[np.float32]:
+        if self.switching and float(obs[_PERSON][0]) < SLOW_RADIUS:
+            return self.slow
         return self.action
 
 
-def run_point(cell: Cell, point: int, action: NDArray[np.float32], seed: int) -> EpisodeSummary:
-    """One episode of a constant set point, with each collision event's phase and context."""
+def run_point(
+    cell: Cell, point: int, action: NDArray[np.float32], seed: int, slow_near_people: bool = False
+) -> EpisodeSummary:
+    """One episode of a set point, with each collision event's phase and context."""
     runner = DeployedPolicy(cell)
-    policy = _Constant(action)
+    policy = _Constant(action, slow_near_people)
     runner.reset(seed)
     history: list[str] = []
     seen: Counter[str] = Counter()
@@ -93,7 +114,7 @@ def run_point(cell: Cell, point: int, action: NDArray[np.float32], seed: int) ->
                 found.append(Collision(point, seed, kind, cell.time, phase, before, tcp_z, tuple(map(float, action))))
             seen[kind] = count
         if result.terminated or result.truncated:
-            return EpisodeSummary(point, seed, int(cell.kpi.placed_ok), tuple(found))
+            return EpisodeSummary(point, seed, int(cell.kpi.placed_ok), tuple(found), ctl.detours)
 
 
 _WORKER: dict[str, Cell] = {}
@@ -103,22 +124,26 @@ def _init_worker(config: CellConfig) -> None:
     _WORKER["cell"] = Cell(config)
 
 
-def _task(point: int, action: NDArray[np.float32], seed: int) -> EpisodeSummary:
-    return run_point(_WORKER["cell"], point, action, seed)
+def _task(point: int, action: NDArray[np.float32], seed: int, slow_near_people: bool) -> EpisodeSummary:
+    return run_point(_WORKER["cell"], point, action, seed, slow_near_people)
 
 
 def sweep(
-    actions: NDArray[np.float32], seeds: Sequence[int], workers: int = 1, config: CellConfig | None = None
+    actions: NDArray[np.float32],
+    seeds: Sequence[int],
+    workers: int = 1,
+    config: CellConfig | None = None,
+    slow_near_people: bool = False,
 ) -> list[EpisodeSummary]:
     """Every set point on every seed, in (point, seed) order."""
     cfg = config or CellConfig()
     jobs = [(i, actions[i], s) for i in range(len(actions)) for s in seeds]
     if workers <= 1:
         cell = Cell(cfg)
-        return [run_point(cell, i, a, s) for i, a, s in jobs]
+        return [run_point(cell, i, a, s, slow_near_people) for i, a, s in jobs]
     ctx = mp.get_context("spawn")  # MuJoCo is not fork-safe
     with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker, initargs=(cfg,)) as pool:
-        futures = [pool.submit(_task, i, a, s) for i, a, s in jobs]
+        futures = [pool.submit(_task, i, a, s, slow_near_people) for i, a, s in jobs]
         return [f.result() for f in futures]
 
 

@@ -50,6 +50,7 @@ def _run(cfg: CellConfig, policy: Any | None = None, seeds: tuple[int, ...] = SE
     agg["gripper_j"] = np.mean([r.kpis["energy_breakdown_j"]["gripper"] for r in results])
     agg["exposure_s"] = [r.kpis["exposure_s"] for r in results]
     agg["throughput"] = [r.scores[0] for r in results]
+    agg["safety"] = [r.scores[5] for r in results]
     return agg
 
 
@@ -103,12 +104,27 @@ def test_every_episode_exposes_the_controller_to_a_person() -> None:
         assert cell.person.visits[0].start <= 10.0
 
 
+#: Paired seeds for the slow-near-people comparison. 505 is the seed whose careful run
+#: once pressed a part into the belt (a re-plan under the speed override; controller.py).
+CAREFUL_SEEDS = tuple(range(500, 508))
+
+
 def test_slowing_down_near_people_scores_higher_on_safety_and_keeps_most_of_the_throughput() -> None:
-    cfg = CellConfig()
-    fast, careful = _run(cfg, speed=1.0), _run(cfg, policy=_SlowNearPeople())
+    # 25 s holds every episode's first visit (it starts 2-10 s in and lasts under 12 s),
+    # which is all that safety sees, at half the ticks of whole episodes.
+    cfg = CellConfig(time_cap=25.0)
+    fast = _run(cfg, seeds=CAREFUL_SEEDS, speed=1.0)
+    careful = _run(cfg, policy=_SlowNearPeople(), seeds=CAREFUL_SEEDS)
+    assert fast["collisions"] == careful["collisions"] == 0
     assert all(e > 0 for e in fast["exposure_s"] + careful["exposure_s"])
-    assert careful["scores_mean"]["safety"] > fast["scores_mean"]["safety"] + 0.03
-    assert careful["scores_mean"]["throughput"] > 0.8 * fast["scores_mean"]["throughput"]
+    gain = np.array(careful["safety"]) - np.array(fast["safety"])
+    # Paired by seed: never worse, clearly better on most seeds and in the mean. (Where
+    # the person comes and goes while the arm is in a held contact phase, the two runs
+    # are the same episode.)
+    assert gain.min() > -0.01, gain
+    assert np.sum(gain > 0.02) >= len(CAREFUL_SEEDS) // 2, gain
+    assert gain.mean() > 0.03, gain
+    assert np.mean(careful["throughput"]) >= 0.9 * np.mean(fast["throughput"])
 
 
 def test_safety_is_scored_per_second_of_exposure() -> None:
