@@ -57,8 +57,12 @@ BELT_DECEL: Final = 0.5  # m/s^2, the belt's ramp
 HOLD_MARGIN: Final = 0.03  # m
 #: Extra time the approach point is placed downstream of the predicted meeting point, s.
 APPROACH_MARGIN: Final = 0.15
-#: Vertical acceleration of the descent onto a part at full speed, m/s^2.
-DESCEND_ACCEL: Final = 3.0
+#: Vertical acceleration of the descent onto a part at full speed, m/s^2. At 3.0 a
+#: descent at speed 0.95 onto a belt running at 0.35 m/s asked for more braking than
+#: the joints give while they also track the belt: the set point went 14 mm below the
+#: grasp height and the finger tips hit the belt (seed 70008). 2.0 keeps every descent
+#: of that set point within 0.3 mm of the grasp height over 10 seeds.
+DESCEND_ACCEL: Final = 2.0
 #: Proportional gain of the conveyor-tracking servo, 1/s.
 TRACK_GAIN: Final = 6.0
 #: A part with another tracked part closer than this (centre to centre, m) is not
@@ -315,18 +319,33 @@ class PickPlaceController:
         if self.phase == "stopped":
             self.phase = self.stopped_from or "idle"
             self.stopped_from = None
-        before = self.phase
+        before, job_before = self.phase, self.job
         try:
             cmd = self._step(s, cfg, interp, ev)
         except ValueError:
             # A target out of reach: drop this attempt; the part stays eligible while
             # it is inside the pick window.
             cmd = self._abort(s)
-        self._q_last = cmd.q_target
         self.ticks_in_phase = 0 if self.phase != before else self.ticks_in_phase + 1
         cmd.belt_hold = self.holding = self._belt_hold(s)
         cmd.settings = self.in_force(cfg)
+        if (self.phase != before or self.job is not job_before) and not cmd.velocity_mode:
+            self._start_move(interp)
+        self._q_last = cmd.q_target
         return cmd, ev
+
+    @staticmethod
+    def _start_move(interp: JointInterpolator) -> None:
+        """A new move (a new phase or a new part) starts from how the arm really moves.
+
+        Under the safety filter's speed override the set point keeps the velocity of its
+        path in path time (real velocity / rate): at a rate of 0.015 an arm creeping at
+        3 mm/s carried 1.8 rad/s of base rotation, and a move re-planned from that state
+        (a new approach, an abort to the ready pose) swept the hand 0.3 m downstream and
+        80 mm down at full speed the moment the person left (seed 505, a part pressed into
+        the belt). The override then applies to the new path as to any other.
+        """
+        interp.rebase(1.0)
 
     def _abort(self, s: Sensed) -> Command:
         """The one way out of a pick: forget the job, open the jaws, go back to the ready pose."""

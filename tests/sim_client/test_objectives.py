@@ -106,17 +106,24 @@ def test_every_episode_exposes_the_controller_to_a_person() -> None:
         assert cell.person.visits[0].start <= 10.0
 
 
+#: Paired seeds for the slow-near-people comparison. 505 is the seed whose careful run
+#: once pressed a part into the belt (a re-plan under the speed override; controller.py).
+CAREFUL_SEEDS = tuple(range(500, 508))
+
+
 def test_slowing_down_near_people_scores_higher_on_safety_and_keeps_most_of_the_throughput() -> None:
-    # Paired by seed over 8 episodes (2 proved nothing: the gap is about 0.03 and a
-    # seed moves it by as much). The safety filter already slows both near the person,
-    # so what is left is the policy's own caution.
-    cfg, seeds = CellConfig(), tuple(range(500, 508))
-    fast, careful = _run(cfg, seeds=seeds, speed=1.0), _run(cfg, seeds=seeds, policy=_SlowNearPeople())
+    # Paired by seed over 8 episodes (2 proved nothing: the gap is a few hundredths and a
+    # seed moves it by as much). The safety filter already slows both near the person, so
+    # what is left is the policy's own caution. 25 s holds every episode's first visit (it
+    # starts 2-10 s in and lasts under 12 s), which is all that safety sees.
+    cfg = CellConfig(time_cap=25.0)
+    fast = _run(cfg, seeds=CAREFUL_SEEDS, speed=1.0)
+    careful = _run(cfg, policy=_SlowNearPeople(), seeds=CAREFUL_SEEDS)
+    assert fast["collisions"] == careful["collisions"] == 0
     assert all(e > 0 for e in fast["exposure_s"] + careful["exposure_s"])
     gain = np.array(careful["safety"]) - np.array(fast["safety"])
     assert stats.ttest_1samp(gain, 0.0, alternative="greater").pvalue < 0.05, gain
-    assert np.mean(careful["throughput"]) > 0.9 * np.mean(fast["throughput"])
-    assert fast["collisions"] == careful["collisions"] == 0
+    assert np.mean(careful["throughput"]) >= 0.9 * np.mean(fast["throughput"])
 
 
 def test_safety_is_scored_per_second_of_exposure() -> None:
