@@ -22,6 +22,7 @@ import pytest
 from asyncua import Client, ua
 
 from tests.service.conftest import Service, start_service
+from tests.service.test_opcua import node
 
 NS_URI = "urn:apo-morl:sorting-cell"
 CLIENT_URI = "urn:example:scada-client"
@@ -75,11 +76,6 @@ async def connect(
     client.set_password(password if password is not None else svc.password(role))
     async with client:
         yield client
-
-
-async def node(client: Client, *path: str) -> ua.Node:
-    ns = await client.get_namespace_index(NS_URI)
-    return await client.nodes.objects.get_child([f"{ns}:{p}" for p in path])
 
 
 def audit(svc: Service, action: str, limit: int = 100) -> list[dict]:
