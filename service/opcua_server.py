@@ -51,6 +51,7 @@ from service.state import CellState
 from service.throttle import FailureThrottle
 from service.validation import STATUS, InputError, Kind, check_context
 from sim_client.layout import OBJECTIVES
+from sim_client.safety import zone
 
 log = logging.getLogger(__name__)
 
@@ -181,7 +182,9 @@ class RoleRules(PermissionRuleset):
             return False
         if action_type_id in _ADMIN:
             return role == "admin"
-        if action_type_id in (_WRITE, _CALL):
+        if action_type_id == _WRITE:
+            return role in ("operator", "admin", "safety")  # safety: its own input only (the write gate)
+        if action_type_id == _CALL:
             return role in ("operator", "admin")
         return True
 
@@ -195,6 +198,8 @@ class Nodes:
     energy: Node | None = None
     estop: Node | None = None
     pstop: Node | None = None
+    separation: Node | None = None
+    zone: Node | None = None
     priorities: list[Node] = field(default_factory=list)
     weights: Node | None = None
     context: dict[str, Node] = field(default_factory=dict)
@@ -242,6 +247,8 @@ class OpcUaServer:
         self.nodes = Nodes()
         self.ns = 0
         self._writable: dict[ua.NodeId, Callable[[ua.DataValue, Actor], Awaitable[ua.StatusCode]]] = {}
+        #: roles that may write a node (default: operator and admin)
+        self._write_roles: dict[ua.NodeId, tuple[Role, ...]] = {}
         self._queue: asyncio.Queue[TickSnapshot] = asyncio.Queue(maxsize=1)
         self._pump: asyncio.Task[None] | None = None
         self._shown = 0  # version of the state record the Priorities and Context nodes show
@@ -348,6 +355,12 @@ class OpcUaServer:
         sparams = await state.add_object(ns, "ParameterSet")
         n.estop = await self._var(sparams, "EmergencyStop", False, ua.VariantType.Boolean)
         n.pstop = await self._var(sparams, "ProtectiveStop", False, ua.VariantType.Boolean)
+        # The safety input: the separation distance (m) from the cell's scanner or PLC, written by
+        # the safety role only (negative: no reading). The filter uses the nearer of it and the person.
+        n.separation = await self._var(sparams, "SeparationDistance", -1.0, ua.VariantType.Double, writable=True)
+        self._writable[n.separation.nodeid] = self._separation_writer
+        self._write_roles[n.separation.nodeid] = ("safety",)
+        n.zone = await self._var(sparams, "Zone", "clear", ua.VariantType.String)
 
         opt = await objects.add_object(ns, "Optimiser")
         n.state = await self._var(opt, "State", "stopped", ua.VariantType.String)
@@ -436,12 +449,17 @@ class OpcUaServer:
             for wv in params.NodesToWrite:
                 handler = self._writable.get(wv.NodeId)
                 if handler is None or wv.AttributeId != ua.AttributeIds.Value:
+                    who = self._actor(user)
+                    if who is not None and who.role == "safety":  # it writes its input and nothing else
+                        self.runtime.reject("opcua")
+                        results.append(_status(ua.StatusCodes.BadUserAccessDenied))
+                        continue
                     slots.append(len(results))
                     results.append(ua.StatusCode())
                     passthrough.NodesToWrite.append(wv)
                     continue
                 actor = self._actor(user)
-                if actor is None or actor.role == "viewer":
+                if actor is None or actor.role not in self._write_roles.get(wv.NodeId, ("operator", "admin")):
                     self.runtime.reject("opcua")
                     results.append(_status(ua.StatusCodes.BadUserAccessDenied))
                     continue
@@ -452,6 +470,14 @@ class OpcUaServer:
             return results
 
         service.write = gated  # type: ignore[method-assign]
+
+    async def _separation_writer(self, dv: ua.DataValue, actor: Actor) -> ua.StatusCode:
+        value = dv.Value.Value if dv.Value is not None else None
+        try:
+            await self.runtime.set_separation(value, actor)
+        except InputError as exc:
+            return _refused(exc)  # counted by the runtime
+        return ua.StatusCode()
 
     def _priority_writer(self, index: int) -> Callable[[ua.DataValue, Actor], Awaitable[ua.StatusCode]]:
         async def write(dv: ua.DataValue, actor: Actor) -> ua.StatusCode:
@@ -618,6 +644,10 @@ class OpcUaServer:
         await write(n.energy.nodeid, dv(float(snap.totals.get("energy_j", 0.0)), d))
         await write(n.estop.nodeid, dv(snap.state == "estop", ua.VariantType.Boolean))
         await write(n.pstop.nodeid, dv(bool(snap.protective_stop), ua.VariantType.Boolean))
+        if n.separation is not None and n.zone is not None:
+            sep = snap.separation_input
+            await write(n.separation.nodeid, dv(-1.0 if sep is None else float(sep), d))
+            await write(n.zone.nodeid, dv(zone(sep), ua.VariantType.String))
         await write(n.state.nodeid, dv(snap.state, ua.VariantType.String))
         await write(n.active_id.nodeid, dv(snap.entry, ua.VariantType.String))
         await write(n.active_weights.nodeid, dv(list(snap.entry_weights), d))

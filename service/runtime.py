@@ -1,10 +1,10 @@
-"""The control runtime: the 20 Hz loop, policy switching, safety filter, KPIs and the audit trail.
+"""The interface side of the control runtime: commands, the state record, audit, metrics.
 
-Threading: REST and OPC UA handlers run on the event loop; each tick's compute
-(observation, ONNX inference, safety filter, 25 physics steps) runs on one
-dedicated worker thread, so the loop stays responsive while MuJoCo works.
-Switch requests are recorded on the event loop and applied by the loop at the
-next tick boundary, so a tick always runs one entry from start to end.
+The 20 Hz loop itself (cell, ONNX inference, safety filter, KPIs) runs in the control
+core, a process of its own (service/core.py), so no HTTP or OPC UA client can take its
+time. Here every change is validated, audited and recorded on the event loop, then sent
+to the core as one command; the core applies it at its next tick and reports each tick
+back, and REST, OPC UA and the page show those reports.
 """
 
 from __future__ import annotations
@@ -13,12 +13,10 @@ import asyncio
 import contextlib
 import copy
 import logging
-import math
 import time
 from collections import deque
 from collections.abc import Callable, Mapping, Sequence
-from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Literal, cast
 
@@ -29,20 +27,20 @@ from policy_store import ArchiveError, ContextAdapter, NothingToRollBackError, P
 from policy_store.store import Selection
 from service import persist
 from service.audit import AuditLog, AuditUnavailableError
+from service.core import Brake, CoreConfig, Report, Run, Select, Separation, TickSnapshot
+from service.core_client import CoreError, CoreProcess
 from service.metrics import Metrics
 from service.settings import Role, Settings
 from service.state import CellState, RunState, Source
-from service.validation import InputError, check_context, check_weight_share, check_weights
+from service.validation import InputError, check_context, check_separation, check_weight_share, check_weights
 from sim_client import layout
 from sim_client.cell import Cell
-from sim_client.control import DeployedPolicy
-from sim_client.scripted import scripted_action
+from sim_client.safety import zone
 
 log = logging.getLogger(__name__)
 
 Interface = Literal["rest", "opcua", "ui", "system"]
 ControlCommand = Literal["start", "stop", "estop", "reset"]
-LATE_THRESHOLD = 0.001  # s: a tick starting later than this after its deadline is "late"
 WINDOW = 2400  # ticks kept for the rolling loop statistics (2 min at 20 Hz)
 SAMPLES = 24_000  # raw tick samples kept for the benchmark (20 min at 20 Hz)
 #: Commands that only take motion away: they act even when the audit log is down (safety first).
@@ -77,40 +75,12 @@ class PendingSwitch:
     selection: Selection
     requested_at: float  # time.monotonic() (= the event loop clock)
     actor: Actor
+    token: int = 0  # echoed by the core's report of the tick that applied it
     previous: str | None = None  # the entry it replaced, set when the loop applies it
 
     @property
     def interface(self) -> Interface:
         return self.actor.interface
-
-
-@dataclass
-class TickSnapshot:
-    """What the loop publishes after every tick (REST status, OPC UA nodes, the page)."""
-
-    tick: int = 0
-    time: float = 0.0  # simulated seconds since the service started
-    wall: float = 0.0  # unix time
-    state: RunState = "stopped"
-    phase: str = "idle"
-    episode: int = 0
-    joint_pos: list[float] = field(default_factory=lambda: [0.0] * 6)
-    joint_vel: list[float] = field(default_factory=lambda: [0.0] * 6)
-    tcp_speed: float = 0.0
-    belt_speed: float = 0.0
-    person_radius: float = 3.0
-    person_separation: float = 3.0
-    protective_stop: bool = False
-    reduced_speed: bool = False
-    fallback_active: bool = False
-    entry: str = ""
-    entry_weights: list[float] = field(default_factory=list)
-    predicted: list[float] = field(default_factory=list)
-    kpis: dict[str, int | float | None] = field(default_factory=dict)
-    totals: dict[str, int | float] = field(default_factory=dict)
-    loop: dict[str, float] = field(default_factory=dict)
-    record: CellState | None = None
-    """the state record this tick ran with (the interfaces show it)."""
 
 
 @dataclass(frozen=True)
@@ -121,15 +91,6 @@ class RenderState:
     qpos: NDArray[np.float64]
     mocap_pos: NDArray[np.float64]
     mocap_quat: NDArray[np.float64]
-
-
-@dataclass(frozen=True)
-class TickResult:
-    snapshot: TickSnapshot
-    compute_s: float
-    inference_s: float
-    fallback: str | None
-    decided: bool  # the policy ran this tick (every decision_ticks, or at once after a switch)
 
 
 def _source(actor: Actor) -> Source:
@@ -160,34 +121,8 @@ class _Smoother(ContextAdapter):
         self._weights = np.array(weights, dtype=np.float64)
 
 
-class _GuardedPolicy:
-    """The selected entry behind the act() contract, with the scripted action as its fallback.
-
-    An exception or a non-finite action from ONNX Runtime is replaced by the fallback
-    for that decision, and `reason` says why.
-    """
-
-    def __init__(self, fallback: NDArray[np.float32]) -> None:
-        self.fallback = fallback
-        self.selection: Selection | None = None
-        self.reason: str | None = None
-
-    def act(self, obs: NDArray[np.float32]) -> NDArray[np.float32]:
-        assert self.selection is not None
-        try:
-            action = self.selection.act(obs)
-        except Exception:
-            log.exception("inference failed for %s", self.selection.id)
-            self.reason = "inference_error"
-            return self.fallback
-        if not np.all(np.isfinite(action)):
-            self.reason = "non_finite"
-            return self.fallback
-        return action
-
-
 class Runtime:
-    """Owns the cell, the policy store, the context adapter and the loop."""
+    """Owns the policy store, the context adapter and the state record; commands the control core."""
 
     def __init__(
         self,
@@ -202,11 +137,9 @@ class Runtime:
         self.store = store
         self.audit = audit
         self.metrics = metrics
+        # Never stepped here: the core runs its own cell from this one's config. This one gives
+        # the page's renderer its model and the view before the first tick.
         self.cell = cell or Cell()
-        # Decisions every decision_ticks, held in between, the safety filter in the cell:
-        # the same stack the trainer evaluates with (sim_client.control).
-        self.stack = DeployedPolicy(self.cell)
-        self._guard = _GuardedPolicy(scripted_action())
         self.adapter = _Smoother()
         #: the embedded default archive (named so in the state file, since its path moves with an upgrade).
         self.embedded = embedded
@@ -229,16 +162,17 @@ class Runtime:
         self._halts = 0  # stops and e-stops so far: a start or reset recorded meanwhile is not applied
         self.snapshot = TickSnapshot()
         self.listeners: list[Callable[[TickSnapshot], None]] = []
-        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="control")
-        self._task: asyncio.Task[None] | None = None
+        self.core: CoreProcess | None = None
+        #: the safety input's separation distance (m) in force, None without a reading.
+        self.separation: float | None = None
+        self._tokens = 0  # Select commands sent so far
+        self._inflight: dict[int, PendingSwitch] = {}  # switches sent, not yet reported applied
         self._stopping = False
         #: (why, last tick before it, fastest joint then in rad/s) once a signal asked the arm
         #: to brake (brake_now).
         self.brake_requested: tuple[str, int, float] | None = None
         #: First tick at which the arm was at rest while stopping (shutdown).
         self.rest_tick: int | None = None
-        self._episode = 0
-        self._seed = settings.seed
         self._compute: deque[float] = deque(maxlen=WINDOW)
         self._lateness: deque[float] = deque(maxlen=WINDOW)
         self._inference: deque[float] = deque(maxlen=WINDOW)
@@ -246,21 +180,20 @@ class Runtime:
         # Raw samples for the latency benchmark: 20 minutes of ticks, the last 5000 switches.
         self.samples: deque[tuple[int, float, float, float, bool]] = deque(maxlen=SAMPLES)
         self.switch_samples: deque[tuple[int, str, float]] = deque(maxlen=5000)
-        self.counts = {"ticks": 0, "late": 0, "missed": 0, "fallbacks": 0, "switches": 0, "rejected": 0}
-        # Counts are ints (JSON 95, not 95.0); energy is the one float.
-        self.totals: dict[str, int | float] = {
-            "placed_ok": 0,
-            "misrouted": 0,
-            "dropped": 0,
+        # ticks, late, missed and fallbacks are the core's own counts, as of its last report.
+        self.counts = {
+            "ticks": 0,
+            "late": 0,
             "missed": 0,
-            "collisions": 0,
-            "energy_j": 0.0,
-            "episodes": 0,
+            "fallbacks": 0,
+            "switches": 0,
+            "rejected": 0,
+            "dropped_reports": 0,
         }
-        self._held_fallback: str | None = None
+        #: what the core's scheduler is ("SCHED_FIFO 10", or SCHED_OTHER where refused), and its pid.
+        self.core_info: dict[str, Any] = {}
         self.last_switch: dict[str, Any] | None = None
         self._tasks: set[asyncio.Future[Any]] = set()
-        self.stack.reset(self._seed, self.selection.entry.weights)
         d = self.cell.data
         self.render_state = RenderState(0.0, d.qpos.copy(), d.mocap_pos.copy(), d.mocap_quat.copy())
         self.metrics.set_active_entry(self.selection.id, store.active.archive_id)
@@ -268,48 +201,76 @@ class Runtime:
 
     # --- lifecycle -----------------------------------------------------------------
     async def start(self) -> None:
+        """Spawn the control core on the current record and selection; CoreError if it fails."""
         if self.settings.autostart and not self.restored:
             self._set_run("running")
         elif self.settings.autostart:
             log.info(
                 "restarted: the cell stays stopped until an operator starts it (autostart applies to a first start)"
             )
-        self._task = asyncio.create_task(self._loop(), name="control-loop")
+        store = self.store
+        config = CoreConfig(
+            period=self.settings.control_period,
+            seed=self.settings.seed,
+            cell=self.cell.cfg,
+            layouts=store.expected_layouts,
+            config_hash=store.expected_config_hash,
+            archive=str(self.selection.archive.path),
+            entry=self.selection.id,
+            run=self.record.run,
+            priority=self.settings.core_priority,
+            log_level=logging.getLogger().getEffectiveLevel(),
+        )
+        self.core = CoreProcess(config, self._on_report, self._on_core_lost)
+        ready = await self.core.start()
+        self.core_info = {"pid": ready.pid, "scheduler": ready.scheduler}
+        log.info("control core: pid %d, %s", ready.pid, ready.scheduler)
         self.metrics.loop_running.set(1)
 
     @property
     def running(self) -> bool:
-        return self._task is not None and not self._task.done()
+        return self.core is not None and self.core.alive
+
+    def _send(self, command: Any) -> None:
+        """One command to the core (nothing before it started: its start config carries the state)."""
+        if self.core is None:
+            return
+        try:
+            self.core.send(command)
+        except CoreError:
+            log.critical("command %r not delivered: the control core has gone", command)
+
+    def _on_core_lost(self) -> None:
+        self.metrics.loop_running.set(0)
 
     def brake_now(self, reason: str) -> None:
         """Stop the arm from the next tick, from a signal handler: no await, no lock, no audit first.
 
-        A stop acts even when nothing else can (the fail-closed audit's one exception); the
-        tick it took effect at is kept for the shutdown record.
+        One atomic write to the core's command pipe. A stop acts even when nothing else can (the
+        fail-closed audit's one exception); the tick it took effect at is kept for the shutdown record.
         """
         if self._stopping:
             return
         self._stopping = True
+        self._send(Brake(reason))
         with contextlib.suppress(RuntimeError):  # the record follows on the loop, between commands
             asyncio.get_running_loop().call_soon_threadsafe(self._set_run, "stopped")
         self.brake_requested = (reason, self.counts["ticks"], max(map(abs, self.snapshot.joint_vel)))
         log.warning("%s: braking from tick %d", reason, self.counts["ticks"] + 1)
 
     async def shutdown(self, brake_ticks: int = 20) -> None:
-        """Protective stop: brake the arm over a few ticks, then end the loop."""
-        if self._task is None:
+        """Protective stop: brake the arm over a few ticks, then end the core."""
+        if self.core is None:
             return
         self._stopping = True
+        self._send(Brake("shutdown"))
         self._set_run("stopped")
         for _ in range(brake_ticks):
-            if max(abs(v) for v in self.snapshot.joint_vel) < 1e-3:
+            if not self.core.alive or max(abs(v) for v in self.snapshot.joint_vel) < 1e-3:
                 break
             await asyncio.sleep(self.settings.control_period)
-        self._task.cancel()
-        with contextlib.suppress(asyncio.CancelledError):
-            await self._task
+        await self.core.stop()
         self.metrics.loop_running.set(0)
-        self._executor.shutdown(wait=True)
         if self._tasks:  # audit records of the last switches
             await asyncio.gather(*self._tasks, return_exceptions=True)
         log.info(
@@ -336,6 +297,7 @@ class Runtime:
         """A run-state change: no await, so it lands between any two other commands."""
         if run != self.record.run:
             self.record = self.record.next(run=run)
+        self._send(Run(run))
         self.metrics.estop.set(1 if run == "estop" else 0)
 
     # --- requests ------------------------------------------------------------------
@@ -456,6 +418,7 @@ class Runtime:
         loop = asyncio.get_running_loop()
         try:
             prepared = await loop.run_in_executor(None, self.store.prepare, path)
+            await self._core_load(prepared.archive.path)
         except ArchiveError as exc:
             self.reject(actor.interface)
             # Nothing changes either way, so a refusal's record is best effort (a failure is logged and counted).
@@ -486,6 +449,11 @@ class Runtime:
             if len(history) < 2:
                 self.reject(actor.interface)
                 raise NothingToRollBackError("no previous archive to roll back to")
+            try:
+                await self._core_load(history[1].path)
+            except ArchiveError:
+                self.reject(actor.interface)
+                raise
             new = self.record.next(archive=history[1].archive_id, pinned=None)  # rollback() clears the pin
             await self._record(actor, "rollback", history[0].archive_id, history[1].archive_id, new)
             archive = self.store.rollback()
@@ -493,6 +461,25 @@ class Runtime:
             selection = self._select(self.requested)
             result = self._commit(replace(new, entry=selection.id), selection, actor, time.monotonic())
             return await self._saved({"archive": archive.archive_id, "entries": len(archive.entries), **result}, actor)
+
+    async def set_separation(self, value: Any, actor: Actor) -> dict[str, Any]:
+        """The safety scanner's separation distance (m; None or negative: no reading).
+
+        Validated, then in force from the next tick, like a stop: a safety input never waits on
+        the audit log. The filter uses the nearer of it and the simulated person. A change of
+        zone is recorded after (each reading is not: a scanner sends many a second).
+        """
+        try:
+            radius = check_separation(value)
+        except InputError:
+            self.reject(actor.interface)
+            raise
+        old, self.separation = self.separation, radius
+        self._send(Separation(radius))
+        before, after = zone(old), zone(radius)
+        if before != after:
+            self._background(self._audit(actor, "safety_input", before, after, detail=f"separation {radius} m"))
+        return {"separation_m": radius, "zone": after}
 
     async def control(self, command: ControlCommand, actor: Actor) -> RunState:
         """`run_command`, for callers that need only the resulting state (OPC UA)."""
@@ -549,6 +536,20 @@ class Runtime:
         log.critical("%s by %s (%s): %s", what, actor.name, actor.interface, message)
         return ControlOutcome(new, message, version)
 
+    async def _core_load(self, path: Path) -> None:
+        """Have the core load an archive before anything refers to it (ArchiveError if it cannot)."""
+        if self.core is None:
+            return
+        try:
+            await self.core.load(str(path))
+        except CoreError as exc:
+            raise ArchiveError(str(exc), path) from exc
+
+    @property
+    def totals(self) -> dict[str, int | float]:
+        """Parts, episodes and energy since start-up, as of the core's last report."""
+        return self.snapshot.totals
+
     def _select(self, requested: NDArray[np.float64]) -> Selection:
         return self.store.select(requested, self.settings.selection_mode)
 
@@ -598,7 +599,10 @@ class Runtime:
         changed = selection.entry is not current.entry or selection.archive is not current.archive
         self.record = state
         if changed:
-            self.pending = PendingSwitch(selection, received, actor)
+            self._tokens += 1
+            self.pending = PendingSwitch(selection, received, actor, self._tokens)
+            self._inflight[self._tokens] = self.pending
+            self._send(Select(selection.archive.archive_id, selection.id, self._tokens))
         return {
             "requested": list(state.weights),
             "entry": selection.id,
@@ -637,7 +641,6 @@ class Runtime:
                 else:
                     lost.append(("pin", f"pin {saved.pinned}: not in archive {active.archive_id}"))
             self.selection = self._select(w)
-            self.stack.reset(self._seed, self.selection.entry.weights)
             self.metrics.set_active_entry(self.selection.id, self.store.active.archive_id)
             self.record = replace(
                 self.record,
@@ -678,155 +681,55 @@ class Runtime:
                 log.critical("%s; a restart would come back on the state before this one", error)
         self.restored = saved is not None or bool(lost) or plan.discarded
 
-    # --- the loop ------------------------------------------------------------------
-    async def _loop(self) -> None:
-        loop = asyncio.get_running_loop()
-        period = self.settings.control_period
-        deadline = loop.time()
-        while True:
-            start = loop.time()
-            lateness = max(0.0, start - deadline)
-            switch = self._apply_pending()
-            record = self.record  # one read: the tick runs, and publishes, this record
-            try:
-                result = await loop.run_in_executor(self._executor, self._tick, self.selection, record.run, switch)
-            except Exception:  # pragma: no cover - a bug, not bad input: keep the loop alive and visible
-                log.exception("tick failed")
-                result = None
-            self._account(lateness, result, switch, start, record)
-            deadline += period
-            now = loop.time()
-            if now > deadline:
-                # Overran the next deadline: count it and skip the slots we missed, so
-                # the schedule stays on the absolute grid instead of drifting.
-                skipped = math.floor((now - deadline) / period) + 1
-                self.counts["missed"] += skipped
-                self.metrics.missed.inc(skipped)
-                deadline += skipped * period
-            await asyncio.sleep(max(0.0, deadline - loop.time()))
+    # --- the core's reports ------------------------------------------------------------
+    def _on_report(self, report: Report) -> None:
+        """One tick as the core ran it: counts, metrics, the switch it applied, the snapshot."""
+        switch = self._applied(report.switch)
+        self._account(report, switch, self.record)
 
-    def _apply_pending(self) -> PendingSwitch | None:
-        p = self.pending
-        if p is None:
+    def _applied(self, token: int | None) -> PendingSwitch | None:
+        """The switch the core applied at this tick (and forget the ones it superseded)."""
+        if token is None:
             return None
-        self.pending = None
-        p.previous = self.selection.id
-        self.selection = p.selection
-        return p
+        switch = self._inflight.pop(token, None)
+        for t in [t for t in self._inflight if t < token]:
+            del self._inflight[t]
+        if switch is None:
+            return None
+        if self.pending is switch:
+            self.pending = None
+        switch.previous = self.selection.id
+        self.selection = switch.selection
+        return switch
 
-    def _tick(self, selection: Selection, state: RunState, switch: PendingSwitch | None) -> TickResult:
-        """One control tick on the worker thread."""
-        t0 = time.perf_counter()
-        cell = self.cell
-        if switch is not None:
-            # A new entry (or new weights) decides at once instead of waiting out the hold.
-            cell.set_weights(selection.entry.weights)
-            self.stack.decide_next()
-        guard = self._guard
-        guard.selection, guard.reason = selection, None
-        # `_stopping` as well: a stop signal sets it between any two bytecodes, where a
-        # record update it interrupted could put the old run state back.
-        stop = state != "running" or self._stopping
-        out = self.stack.tick(guard, protective_stop=stop)
-        fallback = guard.reason if out.decided else self._held_fallback
-        self._held_fallback = fallback
-        if out.result.terminated or out.result.truncated:
-            self._close_episode()
-        snap = self._snapshot(selection, state, cell.reduced_speed, cell.protective_stop, fallback is not None)
-        d = cell.data
-        # A copy for the page's cell view: a renderer thread reads it, never the live data.
-        self.render_state = RenderState(cell.time, d.qpos.copy(), d.mocap_pos.copy(), d.mocap_quat.copy())
-        return TickResult(snap, time.perf_counter() - t0, out.inference_s, fallback, out.decided)
-
-    def _close_episode(self) -> None:
-        k = self.cell.kpi
-        for key in ("placed_ok", "misrouted", "dropped", "missed", "collisions"):
-            self.totals[key] += getattr(k, key)
-        self.totals["energy_j"] += k.energy
-        self.totals["episodes"] += 1
-        self._episode += 1
-        self.stack.reset(self._seed + self._episode, self.selection.entry.weights)
-
-    def _snapshot(
-        self, selection: Selection, state: RunState, reduced: bool, stop: bool, fallback: bool
-    ) -> TickSnapshot:
-        cell, k = self.cell, self.cell.kpi
-        summary_n = k.placed_ok
-        minutes = max(k.t, 1e-9) / 60.0
-        cycles = k.cycles
-        kpis: dict[str, int | float | None] = {
-            "throughput_ppm": summary_n / minutes if k.t > 0 else 0.0,
-            "cycle_time_s": float(np.mean(cycles)) if cycles else None,
-            "energy_per_placement_j": k.energy / summary_n if summary_n else None,
-            "placement_error_mm": float(np.mean(k.pos_errors_mm)) if k.pos_errors_mm else None,
-            "wear_per_placement": k.wear_index / summary_n if summary_n else None,
-            "min_separation_m": None if math.isinf(k.min_separation) else k.min_separation,
-            "placed_ok": int(summary_n),
-            "collisions": int(k.collisions),
-            "success_rate": summary_n / max(1, k.resolved),
-        }
-        entry = selection.entry
-        return TickSnapshot(
-            tick=self.counts["ticks"] + 1,
-            time=cell.time,
-            wall=time.time(),
-            state=state,
-            phase=cell.controller.phase,
-            episode=self._episode,
-            joint_pos=[float(x) for x in cell.data.qpos[:6]],
-            joint_vel=[float(x) for x in cell.data.qvel[:6]],
-            tcp_speed=cell.tcp_speed,
-            belt_speed=cell.belt_speed,
-            person_radius=cell.person_radius,
-            person_separation=cell.person_separation,
-            protective_stop=stop,
-            reduced_speed=reduced,
-            fallback_active=fallback,
-            entry=entry.id,
-            entry_weights=entry.weights.tolist(),
-            predicted=list(entry.entry.objectives.mean),
-            kpis=kpis,
-            totals={
-                **self.totals,
-                "energy_j": self.totals["energy_j"] + k.energy,
-                "placed_ok": self.totals["placed_ok"] + summary_n,
-            },
-        )
-
-    def _account(
-        self,
-        lateness: float,
-        result: TickResult | None,
-        switch: PendingSwitch | None,
-        started: float,
-        record: CellState,
-    ) -> None:
+    def _account(self, report: Report, switch: PendingSwitch | None, record: CellState) -> None:
         m = self.metrics
-        self.counts["ticks"] += 1
-        m.ticks.inc()
+        before, now = self.counts, report.counts
+        m.ticks.inc(now["ticks"] - before["ticks"])
+        m.late_ticks.inc(now["late"] - before["late"])
+        if now["missed"] > before["missed"]:
+            m.missed.inc(now["missed"] - before["missed"])
+        for key in ("ticks", "late", "missed", "fallbacks", "dropped_reports"):
+            before[key] = now[key]
+        lateness = report.lateness
         self._lateness.append(lateness)
         m.tick_lateness.observe(lateness)
-        if lateness > LATE_THRESHOLD:
-            self.counts["late"] += 1
-            m.late_ticks.inc()
-        if result is None:
-            return
-        self._compute.append(result.compute_s)
+        self._compute.append(report.compute_s)
         # Inference runs on decision ticks only; a hold tick has none to report.
-        if result.decided:
-            self._inference.append(result.inference_s)
-            m.inference.observe(result.inference_s)
-        self.samples.append((self.counts["ticks"], result.compute_s, lateness, result.inference_s, result.decided))
-        m.tick_compute.observe(result.compute_s)
-        m.fallback_active.set(1 if result.fallback else 0)
-        if result.fallback:
-            self.counts["fallbacks"] += 1
-            m.fallbacks.labels(reason=result.fallback).inc()
+        if report.decided:
+            self._inference.append(report.inference_s)
+            m.inference.observe(report.inference_s)
+        self.samples.append((now["ticks"], report.compute_s, lateness, report.inference_s, report.decided))
+        m.tick_compute.observe(report.compute_s)
+        m.fallback_active.set(1 if report.fallback else 0)
+        if report.fallback and report.decided:
+            m.fallbacks.labels(reason=report.fallback).inc()
+        self.render_state = RenderState(*report.render)
         if switch is not None:
             # From the request to the start of the first tick that runs the new entry.
-            latency = max(0.0, started - switch.requested_at)
+            latency = max(0.0, report.started - switch.requested_at)
             self._switch_latency.append(latency)
-            self.switch_samples.append((self.counts["ticks"], switch.interface, latency))
+            self.switch_samples.append((now["ticks"], switch.interface, latency))
             m.switch_latency.labels(interface=switch.interface).observe(latency)
             self.counts["switches"] += 1
             m.switches.labels(interface=switch.interface).inc()
@@ -836,7 +739,7 @@ class Runtime:
                 "entry": switch.selection.id,
                 "interface": switch.interface,
                 "latency_s": latency,
-                "tick": self.counts["ticks"],
+                "tick": now["ticks"],
             }
             self._background(
                 self.audit.record(
@@ -849,7 +752,7 @@ class Runtime:
                     detail=f"archive {switch.selection.archive.archive_id}, latency {latency * 1000:.1f} ms",
                 )
             )
-        snap = result.snapshot
+        snap = report.snapshot
         snap.loop = self.loop_stats()
         snap.record = record
         m.state_version.set(record.version)
@@ -859,7 +762,7 @@ class Runtime:
             if v is not None:
                 gauge.set(v)
         self.snapshot = snap
-        if self.brake_requested is not None and self.rest_tick is None and max(map(abs, snap.joint_vel)) < 1e-3:
+        if self.brake_requested is not None and self.rest_tick is None and report.at_rest:
             self.rest_tick = snap.tick  # the first tick at rest after a stop signal
         for listener in self.listeners:
             try:

@@ -10,7 +10,8 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from service import credentials
 
-Role = Literal["viewer", "operator", "admin"]
+Role = Literal["viewer", "operator", "admin", "safety"]
+"""`safety`: the cell's safety PLC or scanner, over OPC UA; it writes the separation input and nothing else."""
 #: Keys and passwords that ship in examples; refused outside --dev.
 PLACEHOLDERS = frozenset(
     {
@@ -67,6 +68,8 @@ class Settings(BaseSettings):
     """start the robot program when the service comes up."""
     seed: int = 0
     """seed of the simulated cell's first episode."""
+    core_priority: int = Field(10, ge=0, le=99)
+    """SCHED_FIFO priority of the control core process (0: none); refused without CAP_SYS_NICE, then logged."""
     log_level: str = "INFO"
 
     # --- the state record (issue 12): what survives a restart ---
@@ -170,7 +173,8 @@ class Settings(BaseSettings):
     def opcua_user_table(self) -> dict[str, OpcUaUser]:
         users = {u.username: u for u in self.opcua_users}
         if self.dev and not users:
-            users = {r: OpcUaUser(username=r, password="dev-password", role=r) for r in ("viewer", "operator", "admin")}
+            roles: tuple[Role, ...] = ("viewer", "operator", "admin", "safety")
+            users = {r: OpcUaUser(username=r, password="dev-password", role=r) for r in roles}
         return users
 
     def check_secrets(self) -> None:

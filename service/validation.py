@@ -146,6 +146,30 @@ def check_weight_share(current: NDArray[np.float64], index: int, value: Any) -> 
     return w
 
 
+MAX_SEPARATION = 100.0  # m: beyond any cell's scanner range
+FIELD_SEP = "separation"
+
+
+def check_separation(value: Any) -> float | None:
+    """A safety scanner's separation distance in m, in [0, MAX_SEPARATION]; None or a negative: no reading."""
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise InputError(
+            "separation must be a number of metres (negative or null: no reading)", Kind.type, "separation"
+        )
+    v = float(value)
+    if not math.isfinite(v):
+        raise InputError("separation must be finite (no NaN or infinity)", Kind.not_finite, FIELD_SEP)
+    if v < 0.0:
+        return None
+    if v > MAX_SEPARATION:
+        raise InputError(
+            f"separation must lie in [0, {MAX_SEPARATION:g}] m, got {v:g}", Kind.out_of_range, "separation"
+        )
+    return v
+
+
 # pydantic error types -> our kinds (pydantic_core error type names).
 _PYDANTIC_KINDS: dict[str, Kind] = {
     "missing": Kind.missing,

@@ -55,6 +55,17 @@ PROTECTIVE_STOP_TIME: Final = REACTION_TIME + BRAKE_TIME
 WARNING_RADIUS: Final = specs.COLLABORATIVE_RADIUS + HUMAN_SPEED * (REACTION_TIME + BRAKE_TIME)
 
 
+def zone(radius: float | None) -> str:
+    """The zone a separation distance lies in: restricted, collaborative, warning or clear."""
+    if radius is None:
+        return "clear"
+    if radius < specs.RESTRICTED_RADIUS:
+        return "restricted"
+    if radius < specs.COLLABORATIVE_RADIUS:
+        return "collaborative"
+    return "warning" if radius < WARNING_RADIUS else "clear"
+
+
 @dataclass(frozen=True)
 class SafetyVerdict:
     """What the cell runs: the bounded action, a scale on its speed limit, a belt cap."""

@@ -14,7 +14,7 @@ from service.settings import Role
 from service.throttle import FailureThrottle
 
 log = logging.getLogger(__name__)
-RANK: dict[Role, int] = {"viewer": 0, "operator": 1, "admin": 2}
+RANK: dict[Role, int] = {"viewer": 0, "operator": 1, "admin": 2, "safety": 0}  # safety: an OPC UA role
 _bearer = HTTPBearer(auto_error=False, description="API key of a viewer, operator or admin")
 
 

@@ -34,6 +34,8 @@ from service.api.schemas import (
     PolicyList,
     Priorities,
     PrioritiesIn,
+    SeparationIn,
+    SeparationOut,
     Status,
     SwitchResult,
     SwitchSample,
@@ -41,6 +43,7 @@ from service.api.schemas import (
 from service.runtime import Actor, InputError, Runtime
 from service.upload import Limits, Refusal, UploadError, iter_chunks, new_staging, unpack
 from sim_client.layout import OBJECTIVES
+from sim_client.safety import zone
 
 health = APIRouter(tags=["health"], route_class=GuardedRoute)
 api = APIRouter(prefix="/api/v1", route_class=GuardedRoute)
@@ -138,8 +141,11 @@ async def get_status(rt: RuntimeDep, _: Viewer) -> Status:
             "reduced_speed": s.reduced_speed,
             "person_radius_m": s.person_radius,
             "person_separation_m": s.person_separation,
+            "separation_input_m": s.separation_input,
+            "zone": zone(s.separation_input),
             "fallback_active": s.fallback_active,
         },
+        core=rt.core_info,
         last_switch=rt.last_switch,
         state_version=rec.version,
         source=rec.in_force,
@@ -387,6 +393,28 @@ async def control(
     except InputError as exc:
         raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from exc
     return ControlResult(state=outcome.state, version=outcome.version, audit_error=outcome.audit_error)
+
+
+@api.put(
+    "/safety/separation",
+    response_model=SeparationOut,
+    name="put_separation",
+    tags=["control"],
+    responses={403: {"description": "outside --dev: the safety input is written over OPC UA by the safety role"}},
+)
+async def put_separation(body: SeparationIn, rt: RuntimeDep, actor: Operator) -> SeparationOut:
+    """Place the person for tests and demos (--dev only): the safety input a scanner or PLC writes over OPC UA."""
+    if not rt.settings.dev:
+        rt.reject(actor.interface)
+        raise HTTPException(
+            status.HTTP_403_FORBIDDEN,
+            "the safety input is written over OPC UA (SafetyState/ParameterSet/SeparationDistance) by a user "
+            "with the safety role; over REST only in --dev (docs/service.md#safety-input)",
+        )
+    try:
+        return SeparationOut(**await rt.set_separation(body.distance_m, actor))
+    except InputError as exc:
+        raise refusal(exc) from exc
 
 
 @api.get("/audit", response_model=AuditList, name="audit", tags=["audit"])

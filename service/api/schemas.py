@@ -38,6 +38,19 @@ class Priorities(BaseModel):
     version: int = Field(description="version of the state record these values are from")
 
 
+class SeparationIn(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    distance_m: float | None = Field(
+        description="the safety scanner's separation distance in m, in [0, 100]; null or negative: no reading"
+    )
+
+
+class SeparationOut(BaseModel):
+    separation_m: float | None = Field(description="the separation distance in force, m (null: none)")
+    zone: str = Field(description="restricted, collaborative, warning or clear")
+
+
 class SwitchResult(BaseModel):
     requested: list[float]
     entry: str
@@ -94,6 +107,9 @@ class Status(BaseModel):
     kpis: dict[str, int | float | None]
     totals: dict[str, int | float] = Field(description="part counts and episodes since start-up, energy in J")
     safety: dict[str, Any]
+    core: dict[str, Any] = Field(
+        default_factory=dict, description="the control core process: its pid and scheduler (SCHED_FIFO where allowed)"
+    )
     last_switch: dict[str, Any] | None
     state_version: int = Field(description="version of the state record (requested weights, context, pin, run state)")
     source: Source = Field(description="what decides the active entry, as in GET /priorities")

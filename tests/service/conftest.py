@@ -27,7 +27,12 @@ KEYS = {
     "operator": "test-operator-Hn3bY6cJ1dF5gS0a",
     "admin": "test-admin-Ue4iO7wE2rT9yP3q",
 }
-PASSWORDS = {"viewer": "viewer-pass-word-1", "operator": "operator-pass-word-2", "admin": "admin-pass-word-3"}
+PASSWORDS = {
+    "viewer": "viewer-pass-word-1",
+    "operator": "operator-pass-word-2",
+    "admin": "admin-pass-word-3",
+    "safety": "safety-pass-word-4",
+}
 #: Seconds for a service to become ready; raise it on a machine that is busy with other work.
 START_TIMEOUT = float(os.environ.get("APO_TEST_START_TIMEOUT", "90"))
 

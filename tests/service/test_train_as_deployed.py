@@ -1,8 +1,9 @@
 """Train as deployed: one archive entry on one seed scores the same in the trainer's evaluation and in the service.
 
 Both run the entry's ONNX graph through sim_client.control (a decision every
-decision_ticks, the safety filter in the cell); the service through its own
-runtime tick, with its fallback guard and its episode bookkeeping.
+decision_ticks, the safety filter in the cell); the service through its control
+core's tick (service/core.py: what the core process runs every 50 ms), with its fallback
+guard and its episode bookkeeping.
 """
 
 from __future__ import annotations
@@ -12,10 +13,7 @@ from pathlib import Path
 import pytest
 
 from policy_store import PolicyStore
-from service.audit import AuditLog
-from service.metrics import Metrics
-from service.runtime import Runtime
-from service.settings import Settings
+from service.core import ControlCore, CoreConfig
 from sim_client.cell import Cell
 from sim_client.config import CellConfig
 from sim_client.layout import layouts_dict
@@ -42,21 +40,29 @@ def _pick(store: PolicyStore, learned: bool) -> int:
 
 
 @pytest.mark.parametrize("learned", [True, False], ids=["learned", "constant"])
-def test_the_same_entry_and_seed_give_the_same_kpis(tmp_path: Path, learned: bool) -> None:
+def test_the_same_entry_and_seed_give_the_same_kpis(learned: bool) -> None:
     store = _store()
     entry = store.active.entries[_pick(store, learned)]
     # The trainer's evaluation.
     ((_, kpis),) = run_episodes(entry, entry.weights, [SEED], Cell(CellConfig()))
-    # The service's runtime, pinned to the same entry, its first episode on the same seed.
-    store.pin(entry.id)
-    settings = Settings(dev=True, data_dir=tmp_path, seed=SEED)
-    rt = Runtime(settings, store, AuditLog(tmp_path / "audit.db"), Metrics(), Cell(CellConfig()))
-    assert rt.selection.id == entry.id
+    # The service's control core on the same entry, its first episode on the same seed.
+    core = ControlCore(
+        CoreConfig(
+            period=0.05,
+            seed=SEED,
+            cell=CellConfig(),
+            layouts=store.expected_layouts,
+            config_hash=store.expected_config_hash,
+            archive=str(DEFAULT_ARCHIVE),
+            entry=entry.id,
+            run="running",
+        )
+    )
     ticks = 0
-    while rt.totals["episodes"] == 0:
-        rt._tick(rt.selection, "running", None)
+    while core.totals["episodes"] == 0:
+        core.tick()
         ticks += 1
     assert ticks == round(kpis["time_s"] / CellConfig().ctrl_dt)
     for key in TOTALS:
-        assert rt.totals[key] == kpis[key], key
-    assert rt.totals["energy_j"] == pytest.approx(kpis["energy_j"], rel=1e-12)
+        assert core.totals[key] == kpis[key], key
+    assert core.totals["energy_j"] == pytest.approx(kpis["energy_j"], rel=1e-12)
