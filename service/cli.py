@@ -197,6 +197,22 @@ def latency(
         typer.echo(f"raw results: {json_out}", err=True)
 
 
+def stress(
+    seconds: Annotated[float, typer.Option(help="length of each load phase, s")] = 30.0,
+    archive: Annotated[Path | None, typer.Option(help="archive to serve (default: the embedded one)")] = None,
+    json_out: Annotated[Path | None, typer.Option("--json", help="write the raw figures here")] = None,
+) -> None:
+    """Hostile and busy clients against a local service, phase by phase, with e-stops throughout."""
+    from service.stress import main
+
+    logging.getLogger("asyncua").setLevel(logging.CRITICAL)
+    try:
+        main(seconds, archive, json_out)
+    except (RuntimeError, OSError) as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(1) from exc
+
+
 def audit_verify(
     data_dir: Annotated[
         Path, typer.Option(envvar="APO_DATA_DIR", help="the service's data directory (holds audit.db)")

@@ -32,6 +32,13 @@ class Metrics:
             buckets=BUCKETS,
             registry=r,
         )
+        self.halt_latency = Histogram(
+            "apo_halt_latency_seconds",
+            "a stop or e-stop request to the start of the first tick of the control core that runs it",
+            ["command"],
+            buckets=BUCKETS,
+            registry=r,
+        )
         self.http = Histogram(
             "apo_http_request_seconds",
             "REST request latency",

@@ -180,6 +180,9 @@ class Runtime:
         # Raw samples for the latency benchmark: 20 minutes of ticks, the last 5000 switches.
         self.samples: deque[tuple[int, float, float, float, bool]] = deque(maxlen=SAMPLES)
         self.switch_samples: deque[tuple[int, str, float]] = deque(maxlen=5000)
+        # Stops and e-stops: (version, command, received, target state) until a report shows them run.
+        self._halts_waiting: list[tuple[int, str, float, RunState]] = []
+        self.halt_samples: deque[dict[str, Any]] = deque(maxlen=1000)
         # ticks, late, missed and fallbacks are the core's own counts, as of its last report.
         self.counts = {
             "ticks": 0,
@@ -516,10 +519,12 @@ class Runtime:
 
     async def _halt(self, command: ControlCommand, actor: Actor) -> ControlOutcome:
         """Stop first, then record: a stop never waits on, or fails with, the audit log."""
+        received = time.monotonic()
         old = self.state
         new: RunState = "estop" if command == "estop" or old == "estop" else "stopped"
         self._set_run(new)
         version = self.record.version
+        self._halts_waiting.append((version, command, received, new))
         self._halts += 1
         task = asyncio.ensure_future(self._audit(actor, command, old, new))
         done, _ = await asyncio.wait({task}, timeout=HALT_AUDIT_TIMEOUT)
@@ -753,6 +758,8 @@ class Runtime:
                 )
             )
         snap = report.snapshot
+        if self._halts_waiting:
+            self._halts_run(report)
         snap.loop = self.loop_stats()
         snap.record = record
         m.state_version.set(record.version)
@@ -769,6 +776,26 @@ class Runtime:
                 listener(snap)
             except Exception:  # pragma: no cover - a listener must not stop the loop
                 log.exception("tick listener failed")
+
+    def _halts_run(self, report: Report) -> None:
+        """Stops that this tick ran: the first tick started after the request, in the stop's state."""
+        waiting = []
+        for version, command, received, target in self._halts_waiting:
+            if report.started >= received and report.snapshot.state == target:
+                latency = report.started - received
+                self.metrics.halt_latency.labels(command=command).observe(latency)
+                self.halt_samples.append(
+                    {
+                        "version": version,
+                        "command": command,
+                        "received": received,
+                        "applied": report.started,
+                        "latency_s": latency,
+                    }
+                )
+            elif time.monotonic() - received < 10.0:  # a stop overtaken by a start never shows: forget it
+                waiting.append((version, command, received, target))
+        self._halts_waiting = waiting
 
     def _background(self, coro: Any) -> None:
         """Run a coroutine off the tick path, keeping a reference until it finishes."""

@@ -29,6 +29,7 @@ from service.api.schemas import (
     AuditOut,
     ControlResult,
     EntryOut,
+    HaltSample,
     Health,
     LoopSamples,
     PolicyList,
@@ -164,6 +165,7 @@ async def loop_samples(
         inference_s=[s[3] for s in ticks],
         decided=[s[4] for s in ticks],
         switches=[SwitchSample(tick=t, interface=i, latency_s=v) for t, i, v in rt.switch_samples if t > since_tick],
+        halts=[HaltSample(**h) for h in rt.halt_samples],
         counts=dict(rt.counts),
     )
 

@@ -145,6 +145,14 @@ class SwitchSample(BaseModel):
     latency_s: float
 
 
+class HaltSample(BaseModel):
+    version: int = Field(description="the state record's version the stop produced (as in its response)")
+    command: str
+    received: float = Field(description="when the service took the request, CLOCK_MONOTONIC s")
+    applied: float = Field(description="start of the core's first tick that ran it, CLOCK_MONOTONIC s")
+    latency_s: float
+
+
 class LoopSamples(BaseModel):
     """Raw per-tick timings after `since_tick` (the latency benchmark reads these)."""
 
@@ -154,4 +162,5 @@ class LoopSamples(BaseModel):
     inference_s: list[float] = Field(description="policy inference of each tick, 0 on a tick that held its action")
     decided: list[bool] = Field(description="whether the policy ran on each tick (every decision_ticks)")
     switches: list[SwitchSample]
+    halts: list[HaltSample] = Field(default_factory=list, description="the last stops and e-stops, received to applied")
     counts: dict[str, int]

@@ -22,7 +22,7 @@ from tests.service.test_startup import assert_refused, ports, serve
 OLD_OPERATOR = KEYS["operator"]
 NEW_OPERATOR = new_key()
 FILE_ADMIN = new_key()
-LOCKOUT_S = 3.0
+LOCKOUT_S = 8.0  # long enough that 20 requests on a busy 2-core box fit inside it
 MAX_FAILURES = 8
 
 

@@ -1,0 +1,354 @@
+"""`apo-morl bench stress`: hostile and busy clients against a real service, phase by phase.
+
+Starts the service (`--dev`, on loopback) and runs, one after the other:
+
+1. `rest`: 200 concurrent REST clients (75 % status, 20 % metrics, 5 % priority PUTs; no wrong
+   keys: the login throttle would lock every client on loopback out, which is its job);
+2. `opcua_sessions`: 50 OPC UA clients opening a session, reading, closing, over and over;
+3. `opcua_killed`: 20 processes that subscribe and are then SIGKILLed, leaving their sessions;
+4. `bodies`: unauthenticated 50 MB JSON bodies and oversized archive uploads, back to back.
+
+During every phase an e-stop prober sends an e-stop, waits for the control core to run it,
+and resets and restarts the cell, over and over. Its latency is from the moment the client
+sent the request to the start of the first core tick that ran it (both CLOCK_MONOTONIC on
+this machine). The loop's own figures (lateness, compute, in-loop inference, missed
+deadlines) come raw from the service (`/api/v1/loop/samples`), and the resident memory of
+every service process (the interface and the control core) from /proc.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import random
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+
+from service.bench import NS_URI, local_service, machine, summarise
+
+OPERATOR = {"Authorization": "Bearer dev-operator"}
+VIEWER = {"Authorization": "Bearer dev-viewer"}
+ADMIN = {"Authorization": "Bearer dev-admin"}
+WEIGHTS = ([3, 1, 1, 2, 1, 2], [1, 1, 3, 1, 2, 1])
+
+
+@dataclass
+class Phase:
+    name: str
+    seconds: float
+    requests: int = 0
+    errors: int = 0
+    statuses: dict[str, int] = field(default_factory=dict)
+    estop_s: list[float] = field(default_factory=list)
+    estop_core_s: list[float] = field(default_factory=list)  # from the service taking the request
+    start_tick: int = 0
+    end_tick: int = 0
+    notes: list[str] = field(default_factory=list)
+
+    def count(self, status: int | str) -> None:
+        self.requests += 1
+        self.statuses[str(status)] = self.statuses.get(str(status), 0) + 1
+
+
+def rss_mb(pid: int) -> dict[str, float]:
+    """Resident memory of `pid` and every descendant (the control core, the renderer), in MB."""
+    children: dict[int, list[int]] = {}
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        with contextlib.suppress(OSError, IndexError, ValueError):
+            ppid = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            children.setdefault(ppid, []).append(int(d.name))
+    out: dict[str, float] = {}
+    todo = [pid]
+    while todo:
+        p = todo.pop()
+        todo += children.get(p, [])
+        with contextlib.suppress(OSError):
+            status = Path(f"/proc/{p}/status").read_text()
+            name = next(line.split()[1] for line in status.splitlines() if line.startswith("Name:"))
+            kb = next(int(line.split()[1]) for line in status.splitlines() if line.startswith("VmRSS:"))
+            out[f"{name}:{p}"] = kb / 1024
+    return out
+
+
+async def _status(c: httpx.AsyncClient, url: str) -> dict[str, Any]:
+    r = await c.get(f"{url}/api/v1/status", headers=VIEWER, timeout=30)
+    return dict(r.json())
+
+
+async def estop_prober(url: str, until: float, phase: Phase) -> None:
+    """E-stop, wait until the core ran it, reset, start; again until `until`."""
+    loop = asyncio.get_running_loop()
+    async with httpx.AsyncClient(timeout=30) as c:
+        while loop.time() < until - 1.0:
+            sent = time.monotonic()
+            r = await c.post(f"{url}/api/v1/control/estop", headers=OPERATOR)
+            version = r.json().get("version") if r.status_code == 200 else None
+            if version is None:
+                phase.notes.append(f"e-stop answered {r.status_code}: {r.text[:200]}")
+            applied = None
+            for _ in range(200):
+                if r.status_code != 200:
+                    break
+                samples = (
+                    await c.get(f"{url}/api/v1/loop/samples", headers=VIEWER, params={"since_tick": 1 << 40})
+                ).json()
+                hit = [h for h in samples.get("halts", []) if h["version"] == version]
+                if hit:
+                    applied = hit[0]["applied"]
+                    phase.estop_core_s.append(hit[0]["latency_s"])
+                    break
+                await asyncio.sleep(0.05)
+            if applied is None:
+                phase.notes.append(f"e-stop version {version} not seen applied within 10 s")
+            else:
+                phase.estop_s.append(applied - sent)
+            await c.post(f"{url}/api/v1/control/reset", headers=OPERATOR)
+            await c.post(f"{url}/api/v1/control/start", headers=OPERATOR)
+            await asyncio.sleep(0.3 + random.random() * 0.4)
+
+
+async def rest_clients(url: str, until: float, phase: Phase, n: int = 200) -> None:
+    limits = httpx.Limits(max_connections=n, max_keepalive_connections=n)
+    async with httpx.AsyncClient(timeout=30, limits=limits) as c:
+
+        async def one(i: int) -> None:
+            rnd = random.Random(i)
+            loop = asyncio.get_running_loop()
+            while loop.time() < until:
+                x = rnd.random()
+                try:
+                    if x < 0.05:
+                        r = await c.put(f"{url}/api/v1/priorities", headers=OPERATOR, json={"weights": WEIGHTS[i % 2]})
+                    elif x < 0.30:
+                        r = await c.get(f"{url}/metrics")
+                    else:
+                        r = await c.get(f"{url}/api/v1/status", headers=VIEWER)
+                    phase.count(r.status_code)
+                except httpx.HTTPError as exc:
+                    phase.errors += 1
+                    phase.count(type(exc).__name__)
+
+        await asyncio.gather(*(one(i) for i in range(n)))
+
+
+async def opcua_sessions(endpoint: str, until: float, phase: Phase, n: int = 50) -> None:
+    from asyncua import Client
+
+    async def one(i: int) -> None:
+        loop = asyncio.get_running_loop()
+        while loop.time() < until:
+            try:
+                async with Client(endpoint, timeout=10) as client:
+                    ns = await client.get_namespace_index(NS_URI)
+                    ticks = await client.nodes.objects.get_child([f"{ns}:Optimiser", f"{ns}:LoopStats", f"{ns}:Ticks"])
+                    await ticks.read_value()
+                phase.count("session")
+            except Exception as exc:  # a refused or timed-out session is a result here
+                phase.errors += 1
+                phase.count(type(exc).__name__)
+
+    await asyncio.gather(*(one(i) for i in range(n)))
+
+
+SUBSCRIBER = """
+import asyncio, sys
+from asyncua import Client
+async def main():
+    client = Client(sys.argv[1], timeout=10)
+    await client.connect()
+    ns = await client.get_namespace_index("urn:apo-morl:sorting-cell")
+    opt = await client.nodes.objects.get_child([f"{ns}:Optimiser"])
+    nodes = [await opt.get_child([f"{ns}:LoopStats", f"{ns}:Ticks"])]
+    nodes.append(await opt.get_child([f"{ns}:KPIs", f"{ns}:Throughput"]))
+    class H:
+        def datachange_notification(self, node, val, data): pass
+    sub = await client.create_subscription(50, H())
+    await sub.subscribe_data_change(nodes, sampling_interval=50)
+    print("subscribed", flush=True)
+    await asyncio.sleep(3600)
+asyncio.run(main())
+"""
+
+
+async def opcua_killed(endpoint: str, until: float, phase: Phase, n: int = 20) -> None:
+    """Start `n` subscriber processes, SIGKILL each once it has subscribed; their sessions stay behind."""
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", SUBSCRIBER, endpoint], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL
+        )
+        for _ in range(n)
+    ]
+    loop = asyncio.get_running_loop()
+    for p in procs:
+        assert p.stdout is not None
+        line = await loop.run_in_executor(None, p.stdout.readline)
+        phase.count("subscribed" if line.startswith(b"subscribed") else "failed")
+        await asyncio.sleep(0.5)
+        p.send_signal(signal.SIGKILL)
+        p.wait()
+    await asyncio.sleep(max(0.0, until - loop.time()))
+
+
+async def big_bodies(url: str, until: float, phase: Phase) -> None:
+    """Unauthenticated 50 MB JSON bodies and oversized uploads (70 MB), each on a raw socket."""
+    host, port = url.removeprefix("http://").split(":")
+    chunk = b" " * (1 << 20)
+
+    async def send(head: bytes, size: int) -> str:
+        reader, writer = await asyncio.open_connection(host, int(port))
+        try:
+            writer.write(head)
+            sent = 0
+            with contextlib.suppress(ConnectionError):
+                while sent < size:
+                    writer.write(chunk)
+                    await writer.drain()
+                    sent += len(chunk)
+            line = await asyncio.wait_for(reader.readline(), 30)
+            return line.split(b" ")[1].decode() if line else "closed"
+        except (ConnectionError, TimeoutError, IndexError) as exc:
+            return type(exc).__name__
+        finally:
+            writer.close()
+            with contextlib.suppress(Exception):
+                await writer.wait_closed()
+
+    body = 50 << 20
+    upload = 70 << 20
+    loop = asyncio.get_running_loop()
+    k = 0
+    while loop.time() < until:
+        if k % 2 == 0:
+            head = (
+                f"PUT /api/v1/priorities HTTP/1.1\r\nHost: {host}\r\nContent-Type: application/json\r\n"
+                f"Content-Length: {body}\r\n\r\n"
+            ).encode()
+            phase.count(await send(head, body))
+        else:
+            head = (
+                f"POST /api/v1/archive HTTP/1.1\r\nHost: {host}\r\nAuthorization: Bearer dev-admin\r\n"
+                f"Content-Type: multipart/form-data; boundary=x\r\nContent-Length: {upload}\r\n\r\n"
+            ).encode()
+            phase.count(await send(head, upload))
+        k += 1
+
+
+async def run(seconds: float, archive: Path | None) -> dict[str, Any]:
+    phases: list[tuple[Phase, Callable[[str, str, float, Phase], Awaitable[None]]]] = [
+        (Phase("rest", seconds), lambda u, e, t, p: rest_clients(u, t, p)),
+        (Phase("opcua_sessions", seconds), lambda u, e, t, p: opcua_sessions(e, t, p)),
+        (Phase("opcua_killed", max(seconds, 25.0)), lambda u, e, t, p: opcua_killed(e, t, p)),
+        (Phase("bodies", seconds), lambda u, e, t, p: big_bodies(u, t, p)),
+    ]
+    async with local_service(archive) as (url, endpoint, pid), httpx.AsyncClient(timeout=30) as c:
+        await c.post(f"{url}/api/v1/control/start", headers=OPERATOR)
+        await asyncio.sleep(5.0)  # settle
+        first = (await _status(c, url))["tick"]
+        rss: list[dict[str, float]] = [rss_mb(pid)]
+        loop = asyncio.get_running_loop()
+        for phase, load in phases:
+            phase.start_tick = (await _status(c, url))["tick"]
+            until = loop.time() + phase.seconds
+            t0 = time.monotonic()
+            await asyncio.gather(load(url, endpoint, until, phase), estop_prober(url, until, phase))
+            phase.notes.append(f"ran {time.monotonic() - t0:.1f} s")
+            phase.end_tick = (await _status(c, url))["tick"]
+            rss.append(rss_mb(pid))
+            print(f"{phase.name}: {phase.requests} requests, {len(phase.estop_s)} e-stops", file=sys.stderr)
+        samples = (await c.get(f"{url}/api/v1/loop/samples", headers=VIEWER, params={"since_tick": first})).json()
+        status = await _status(c, url)
+    return report(phases, samples, status, rss)
+
+
+def _slice(samples: dict[str, Any], key: str, lo: int, hi: int) -> list[float]:
+    first = samples["first_tick"]
+    values: list[float] = samples[key]
+    return values[max(0, lo - first) : max(0, hi - first + 1)]
+
+
+def report(
+    phases: list[tuple[Phase, Any]], samples: dict[str, Any], status: dict[str, Any], rss: list[dict[str, float]]
+) -> dict[str, Any]:
+    decided = np.asarray(samples["decided"], dtype=bool)
+    inference = np.asarray(samples["inference_s"])[decided]
+    out: dict[str, Any] = {
+        "machine": machine(),
+        "core": status.get("core", {}),
+        "counts": samples["counts"],
+        "lateness_ms": summarise(np.asarray(samples["lateness_s"])),
+        "compute_ms": summarise(np.asarray(samples["compute_s"])),
+        "inference_ms": summarise(inference),
+        "rss_mb": [
+            {"after": p, "total": round(sum(r.values()), 1), "processes": r}
+            for p, r in zip(["start"] + [ph.name for ph, _ in phases], rss, strict=True)
+        ],
+        "phases": [],
+    }
+    all_estops: list[float] = []
+    for ph, _ in phases:
+        lat = _slice(samples, "lateness_s", ph.start_tick, ph.end_tick)
+        dec = _slice(samples, "decided", ph.start_tick, ph.end_tick)
+        inf = [v for v, d in zip(_slice(samples, "inference_s", ph.start_tick, ph.end_tick), dec, strict=True) if d]
+        all_estops += ph.estop_s
+        out["phases"].append(
+            {
+                "name": ph.name,
+                "seconds": ph.seconds,
+                "ticks": [ph.start_tick, ph.end_tick],
+                "requests": ph.requests,
+                "statuses": ph.statuses,
+                "errors": ph.errors,
+                "lateness_ms": summarise(np.asarray(lat)),
+                "inference_ms": summarise(np.asarray(inf)),
+                "estop_ms": summarise(np.asarray(ph.estop_s)),
+                "estop_from_received_ms": summarise(np.asarray(ph.estop_core_s)),
+                "estops": len(ph.estop_s),
+                "notes": ph.notes,
+            }
+        )
+    out["estop_ms"] = summarise(np.asarray(all_estops))
+    return out
+
+
+def format_table(r: dict[str, Any]) -> str:
+    lines = [
+        f"control core: {r['core']}",
+        f"ticks {r['counts'].get('ticks')}, missed deadlines {r['counts'].get('missed')}, "
+        f"late (> 1 ms) {r['counts'].get('late')}, dropped reports {r['counts'].get('dropped_reports')}",
+        "",
+        "| phase | requests | lateness p99 ms | max ms | in-loop inference p99 ms | e-stops "
+        "| e-stop p50 / p99 / max ms, from sent | p99 from received |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for p in r["phases"]:
+        e, lat, inf = p["estop_ms"], p["lateness_ms"], p["inference_ms"]
+        lines.append(
+            f"| {p['name']} | {p['requests']} | {lat.get('p99', 0):.3f} | {lat.get('max', 0):.3f} | "
+            f"{inf.get('p99', 0):.3f} | {p['estops']} | "
+            f"{e.get('p50', 0):.1f} / {e.get('p99', 0):.1f} / {e.get('max', 0):.1f} | "
+            f"{p['estop_from_received_ms'].get('p99', 0):.1f} |"
+        )
+    lines.append("")
+    lines.append("RSS of all service processes, MB: " + ", ".join(f"{x['after']} {x['total']}" for x in r["rss_mb"]))
+    return "\n".join(lines)
+
+
+def main(seconds: float, archive: Path | None, json_path: Path | None) -> dict[str, Any]:
+    result = asyncio.run(run(seconds, archive))
+    print(format_table(result))
+    if json_path is not None:
+        json_path.parent.mkdir(parents=True, exist_ok=True)
+        json_path.write_text(json.dumps(result, indent=2) + "\n")
+    return result
