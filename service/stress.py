@@ -21,6 +21,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import multiprocessing as mp
 import random
 import signal
 import subprocess
@@ -87,36 +88,49 @@ async def _status(c: httpx.AsyncClient, url: str) -> dict[str, Any]:
     return dict(r.json())
 
 
-async def estop_prober(url: str, until: float, phase: Phase) -> None:
-    """E-stop, wait until the core ran it, reset, start; again until `until`."""
-    loop = asyncio.get_running_loop()
-    async with httpx.AsyncClient(timeout=30) as c:
-        while loop.time() < until - 1.0:
+def _probe(url: str, seconds: float, out: Any) -> None:
+    """E-stop, wait until the core ran it, reset, start; again for `seconds`. In a process of its
+    own, so that the load's own client tasks do not delay the probe's requests."""
+    sent_to_applied: list[float] = []
+    received_to_applied: list[float] = []
+    notes: list[str] = []
+    rnd = random.Random(0)
+    until = time.monotonic() + seconds
+    with httpx.Client(timeout=30) as c:
+        while time.monotonic() < until - 1.0:
             sent = time.monotonic()
-            r = await c.post(f"{url}/api/v1/control/estop", headers=OPERATOR)
+            r = c.post(f"{url}/api/v1/control/estop", headers=OPERATOR)
             version = r.json().get("version") if r.status_code == 200 else None
             if version is None:
-                phase.notes.append(f"e-stop answered {r.status_code}: {r.text[:200]}")
-            applied = None
-            for _ in range(200):
-                if r.status_code != 200:
+                notes.append(f"e-stop answered {r.status_code}: {r.text[:200]}")
+            hit = None
+            for _ in range(200 if version is not None else 0):
+                samples = c.get(f"{url}/api/v1/loop/samples", headers=VIEWER, params={"since_tick": 1 << 40}).json()
+                hit = next((h for h in samples.get("halts", []) if h["version"] == version), None)
+                if hit is not None:
                     break
-                samples = (
-                    await c.get(f"{url}/api/v1/loop/samples", headers=VIEWER, params={"since_tick": 1 << 40})
-                ).json()
-                hit = [h for h in samples.get("halts", []) if h["version"] == version]
-                if hit:
-                    applied = hit[0]["applied"]
-                    phase.estop_core_s.append(hit[0]["latency_s"])
-                    break
-                await asyncio.sleep(0.05)
-            if applied is None:
-                phase.notes.append(f"e-stop version {version} not seen applied within 10 s")
+                time.sleep(0.05)
+            if hit is None:
+                notes.append(f"e-stop version {version} not seen applied within 10 s")
             else:
-                phase.estop_s.append(applied - sent)
-            await c.post(f"{url}/api/v1/control/reset", headers=OPERATOR)
-            await c.post(f"{url}/api/v1/control/start", headers=OPERATOR)
-            await asyncio.sleep(0.3 + random.random() * 0.4)
+                sent_to_applied.append(hit["applied"] - sent)
+                received_to_applied.append(hit["latency_s"])
+            c.post(f"{url}/api/v1/control/reset", headers=OPERATOR)
+            c.post(f"{url}/api/v1/control/start", headers=OPERATOR)
+            time.sleep(0.3 + rnd.random() * 0.4)
+    out.put((sent_to_applied, received_to_applied, notes))
+
+
+async def estop_prober(url: str, until: float, phase: Phase) -> None:
+    ctx = mp.get_context("spawn")
+    q = ctx.Queue()
+    proc = ctx.Process(target=_probe, args=(url, until - asyncio.get_running_loop().time(), q))
+    proc.start()
+    sent, received, notes = await asyncio.to_thread(q.get)
+    await asyncio.to_thread(proc.join)
+    phase.estop_s += sent
+    phase.estop_core_s += received
+    phase.notes += notes
 
 
 async def rest_clients(url: str, until: float, phase: Phase, n: int = 200) -> None:

@@ -124,6 +124,8 @@ class StreamHub:
             "mode": rt.selection.mode,
             "entry_weights": s.entry_weights,
             "requested": rt.requested.tolist(),
+            "source": rt.record.in_force,  # the state record's, never derived by the page
+            "version": rt.record.version,
             "pinned": rt.store.pinned,
             "context": rt.context.model_dump(),
             "archive": {"id": rt.store.active.archive_id, "version": rt.store.version},
@@ -136,6 +138,7 @@ class StreamHub:
                 "fallback_active": s.fallback_active,
                 "person_separation_m": s.person_separation,
                 "person_radius_m": s.person_radius,
+                "separation_input_m": s.separation_input,
             },
             "tcp_speed": s.tcp_speed,
             "belt_speed": s.belt_speed,

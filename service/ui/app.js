@@ -254,6 +254,7 @@
     if (state.paintedAt > state.editUntil) { state.requested = m.requested; renderSliders(m.requested); }
     renderStatus(m);
     renderPresets(m.context);
+    setText("#prio-source", m.source);
     const look = `${m.entry}|${m.pinned}|${m.requested.map((v) => v.toFixed(3))}`;
     if (look !== state.paretoLook) { state.paretoLook = look; highlightPareto(m); }
     drawTiming();
@@ -429,8 +430,6 @@
       const pressed = String(Boolean(p.on(ctx)));
       if (b.getAttribute("aria-pressed") !== pressed) b.setAttribute("aria-pressed", pressed);
     }
-    const neutral = JSON.stringify({ ...NEUTRAL, ...ctx }) === JSON.stringify(NEUTRAL);
-    setText("#prio-source", neutral ? "explicit" : "context");
   }
 
   // --- the Pareto front (parallel coordinates) ------------------------------------------------

@@ -161,6 +161,8 @@ def test_slider_changes_the_priorities_through_rest(browser: Browser, svc: Servi
     # The other five shared the remaining 0.4 in their old proportions (equal here).
     assert all(abs(weights[o] - 0.08) < 0.011 for o in OBJ[:5])
     assert page.inner_text("#weight-sum") == "1.00"
+    # The page shows the state record's source (the slider's PUT came in as "ui"), not one it derives.
+    wait_for(lambda: page.inner_text("#prio-source") == "ui", what="source ui on the page")
     # The audit row is written off the event loop, so it may land just after the weights.
     records = wait_for(
         lambda: admin.get("/api/v1/audit", params={"action": "priorities", "limit": 1}).json()["records"],
@@ -178,6 +180,7 @@ def test_context_preset_goes_through_the_api(browser: Browser, svc: Service, adm
     p = wait_for(lambda: (r := admin.get("/api/v1/priorities").json())["context"]["people_present"] and r)
     assert p["source"] == "context" and p["weights"]["safety"] > before
     page.wait_for_selector("#preset-people_present[aria-pressed=true]")
+    wait_for(lambda: page.inner_text("#prio-source") == "context", what="source context on the page")
     record = admin.get("/api/v1/audit", params={"action": "context", "limit": 1}).json()["records"][0]
     assert record["interface"] == "ui" and record["new"]["people_present"] is True
     page.context.close()
