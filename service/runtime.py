@@ -244,7 +244,17 @@ class Runtime:
             log.critical("command %r not delivered: the control core has gone", command)
 
     def _on_core_lost(self) -> None:
+        """The core process exited without being told to: nothing drives the cell. Say so loudly."""
         self.metrics.loop_running.set(0)
+        self._background(self._record_core_lost())
+
+    async def _record_core_lost(self) -> None:
+        process = self.core.process if self.core is not None else None
+        if process is not None:
+            await asyncio.to_thread(process.join, 2.0)  # its pipe closed first: reap it for the exit code
+        code = process.exitcode if process is not None else None
+        detail = "the control core exited; readyz fails until the service is restarted"
+        await self._audit(SYSTEM, "core_lost", None, code, detail=detail)
 
     def brake_now(self, reason: str) -> None:
         """Stop the arm from the next tick, from a signal handler: no await, no lock, no audit first.
