@@ -364,7 +364,7 @@ class ControlCore:
         out = self.stack.tick(guard, protective_stop=stop, external_radius=self.separation)
         fallback = guard.reason if out.decided else self._held_fallback
         self._held_fallback = fallback
-        if fallback is not None and out.decided:
+        if fallback is not None:  # every tick that runs the fallback's action, held or new
             self.counts["fallbacks"] += 1
         if out.result.terminated or out.result.truncated:
             self._close_episode()

@@ -737,7 +737,7 @@ class Runtime:
         self.samples.append((now["ticks"], report.compute_s, lateness, report.inference_s, report.decided))
         m.tick_compute.observe(report.compute_s)
         m.fallback_active.set(1 if report.fallback else 0)
-        if report.fallback and report.decided:
+        if report.fallback:
             m.fallbacks.labels(reason=report.fallback).inc()
         self.render_state = RenderState(*report.render)
         if switch is not None:
