@@ -22,6 +22,7 @@ import asyncio
 import contextlib
 import json
 import multiprocessing as mp
+import os
 import random
 import signal
 import subprocess
@@ -299,6 +300,7 @@ def report(
     inference = np.asarray(samples["inference_s"])[decided]
     out: dict[str, Any] = {
         "machine": machine(),
+        "load_average_at_end": list(os.getloadavg()),  # what else the machine was doing
         "core": status.get("core", {}),
         "counts": samples["counts"],
         "lateness_ms": summarise(np.asarray(samples["lateness_s"])),
