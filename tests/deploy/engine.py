@@ -1,15 +1,18 @@
 """Build and run the service image with whatever container tooling this machine has.
 
-* docker, when an engine answers `docker info` and it has a base image to build on:
-  the Dockerfile's default (python:3.11-slim) present or pullable, or else a Debian
-  bookworm minbase made with debootstrap (bookworm ships Python 3.11) and loaded with
-  `docker import`, as docs/deploy.md does offline. The Dockerfile needs no BuildKit:
-  with buildx the build uses BuildKit, without it (Docker 20.10, or a 28.x client
-  without the plugin) the classic builder (DOCKER_BUILDKIT=0). `docker run --network host`.
-* otherwise buildah with chroot isolation (no daemon, cgroups or user namespaces
-  needed), overlay storage where the kernel mounts it for us, else vfs, on the same
-  debootstrapped base, imported with `buildah from scratch` + `buildah add`.
-  Containers run with `buildah from` + `buildah run --network host`.
+* docker, when an engine answers `docker info`, a one-line build (FROM scratch) works
+  with the builder it will use, and it has a base image to build on: the Dockerfile's
+  default (python:3.11-slim) present or pullable, or else a Debian bookworm minbase
+  made with debootstrap (bookworm ships Python 3.11) and loaded with `docker import`,
+  as docs/deploy.md does offline. The Dockerfile needs no BuildKit: with buildx the
+  build uses BuildKit, without it (Docker 20.10, or a 28.x client without the plugin)
+  the classic builder (DOCKER_BUILDKIT=0). `docker build` and `docker run` use
+  `--network host`, so a daemon without a bridge or NAT builds and serves too.
+* otherwise, or when the docker build fails all the same, buildah with chroot
+  isolation (no daemon, cgroups or user namespaces needed), overlay storage where the
+  kernel mounts it for us, else vfs, on the same debootstrapped base, imported with
+  `buildah from scratch` + `buildah add`. Containers run with `buildah from` +
+  `buildah run --network host`.
 
 The host's CA bundle (it trusts a TLS-inspecting proxy, if there is one) goes into
 deploy/ca/ for the build, where the Dockerfile picks it up, and is removed afterwards.
@@ -160,15 +163,46 @@ def _docker_base_available(docker: Engine) -> bool:
     return not os.environ.get("APO_CONTAINER_BASE_IMAGE") and _can_debootstrap()
 
 
-def find_engine() -> Engine | None:
-    """docker if its engine answers and has a base image, else buildah if installed, else None."""
+def _docker_can_build(docker: Engine) -> bool:
+    """A one-line build (FROM scratch, no base, no network) with the builder `docker` will use.
+
+    Catches what `docker info` does not: a current client whose daemon defaults to BuildKit
+    without the buildx plugin ("BuildKit is enabled but the buildx component is missing"),
+    or a daemon that answers but whose builder is broken."""
+    with tempfile.TemporaryDirectory(prefix="apo-morl-probe-") as ctx:
+        (Path(ctx) / "Dockerfile").write_text("FROM scratch\nLABEL org.apo-morl.probe=1\n")
+        tag = f"localhost/apo-morl-probe:{uuid.uuid4().hex[:8]}"
+        try:
+            proc = subprocess.run(
+                ["docker", "build", "--quiet", "-t", tag, ctx],
+                capture_output=True,
+                timeout=120,
+                check=False,
+                env=_env(docker),
+            )
+        except (subprocess.TimeoutExpired, OSError):
+            return False
+        _ok(["docker", "image", "rm", "--force", tag], timeout=60)
+        return proc.returncode == 0
+
+
+def candidates() -> list[Engine]:
+    """The engines that should build here, best first: docker where its engine answers, a trivial
+    build works and a base image can be had; then buildah where it is installed."""
+    found = []
     if shutil.which("docker") and _ok(["docker", "info"], timeout=20):
         docker = Engine("docker", buildkit=_ok(["docker", "buildx", "version"], timeout=20))
-        if _docker_base_available(docker):
-            return docker
+        if _docker_can_build(docker) and _docker_base_available(docker):
+            found.append(docker)
     if shutil.which("buildah"):
-        return Engine("buildah", _pick_storage_driver())
-    return None
+        found.append(Engine("buildah", _pick_storage_driver()))
+    return found
+
+
+def find_engine() -> Engine | None:
+    """The first of candidates(), or None."""
+    found = candidates()
+    return found[0] if found else None
 
 
 def image_exists(engine: Engine, ref: str) -> bool:
@@ -321,9 +355,12 @@ def _logged(cmd: Sequence[str], log: IO[str] | None, timeout: float, env: dict[s
 def build_command(engine: Engine, base: str, tag: str = IMAGE) -> list[str]:
     """The exact build command, with the BASE_IMAGE build argument."""
     args: list[str] = ["build", "-f", str(REPO / "Dockerfile"), "-t", tag, "--build-arg", f"BASE_IMAGE={base}"]
+    # The host's network for the RUN steps (apt, pip), as for the containers: a daemon started
+    # without a bridge or without NAT (dockerd --bridge=none / --iptables=false) builds too.
+    args += ["--network", "host"]
     if engine.kind == "buildah":
         # docker format keeps HEALTHCHECK (OCI has no field for it); --layers caches every step.
-        args += ["--isolation", "chroot", "--network", "host", "--format", "docker", "--layers"]
+        args += ["--isolation", "chroot", "--format", "docker", "--layers"]
     return engine.cmd(*args, str(REPO))
 
 
@@ -346,6 +383,42 @@ def build(engine: Engine, base: str, tag: str = IMAGE, log: IO[str] | None = Non
     with _host_ca_in_context():
         _logged(build_command(engine, base, tag), log, timeout=timeout, env=_env(engine))
     return time.monotonic() - t0
+
+
+@dataclass(frozen=True)
+class Built:
+    """The image as built by the first engine that could: which one, on what base, how long."""
+
+    engine: Engine
+    base: str
+    base_s: float
+    build_s: float
+    #: Engines tried before it, each with the end of its error (the log has the rest).
+    failed: tuple[str, ...] = ()
+    #: The oversized build store was emptied first (trim_store).
+    trimmed: bool = False
+
+
+def build_with_fallback(engines: Sequence[Engine], log: IO[str] | None = None, tag: str = IMAGE) -> Built:
+    """Make the base and build with each engine in turn until one succeeds (docker, then buildah):
+    a daemon that answers but cannot build here (no registry, no network for the build, a broken
+    builder) is not the Dockerfile's fault. Raises EngineError, with every engine's error, if none can."""
+    failed: list[str] = []
+    for engine in engines:
+        try:
+            trimmed = trim_store(engine)
+            t0 = time.monotonic()
+            base = base_image(engine, log)
+            base_s = time.monotonic() - t0
+            build_s = build(engine, base, tag, log=log)
+        except EngineError as exc:
+            failed.append(f"{engine.describe()}: {_tail(str(exc), 8)}")
+            if log is not None:
+                log.write(f"\n*** {engine.kind} could not build: {exc}\n")
+                log.flush()
+            continue
+        return Built(engine, base, base_s, build_s, tuple(failed), trimmed)
+    raise EngineError("no engine could build the image:\n" + "\n".join(failed or ["no engine"]))
 
 
 _UNITS = {"b": 1, "kb": 1e3, "mb": 1e6, "gb": 1e9, "kib": 1024, "mib": 1024**2, "gib": 1024**3}
@@ -480,16 +553,17 @@ def main() -> None:
     """`python -m tests.deploy.engine`: build the image as the test does; print command, time, size."""
     import sys
 
-    engine = find_engine()
-    if engine is None:
-        sys.exit("no container builder: neither a docker engine (docker info) nor buildah")
-    trim_store(engine)
-    t0 = time.monotonic()
-    base = base_image(engine, sys.stderr)
-    print(f"engine: {engine.describe()}\nbase image: {base} ({time.monotonic() - t0:.0f} s)", flush=True)
-    print("build:", " ".join(build_command(engine, base)), flush=True)
-    seconds = build(engine, base, log=sys.stderr)
-    print(f"built {IMAGE} in {seconds:.0f} s, {image_size(engine) / 1e6:.0f} MB uncompressed")
+    engines = candidates()
+    if not engines:
+        sys.exit("no container builder: neither a docker engine that can build (docker info) nor buildah")
+    print("engines:", "; ".join(e.describe() for e in engines), flush=True)
+    built = build_with_fallback(engines, sys.stderr)
+    for failure in built.failed:
+        print(f"could not build with {failure}", flush=True)
+    engine = built.engine
+    print(f"engine: {engine.describe()}\nbase image: {built.base} ({built.base_s:.0f} s)", flush=True)
+    print("build:", " ".join(build_command(engine, built.base)), flush=True)
+    print(f"built {IMAGE} in {built.build_s:.0f} s, {image_size(engine) / 1e6:.0f} MB uncompressed")
 
 
 if __name__ == "__main__":

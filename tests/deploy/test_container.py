@@ -43,30 +43,36 @@ def _report(request: pytest.FixtureRequest, line: str) -> None:
 
 
 @pytest.fixture(scope="module")
-def engine() -> ce.Engine:
-    found = ce.find_engine()
-    if found is None:
-        pytest.skip("no container builder: no docker engine answers `docker info` and buildah is not installed")
-    return found
-
-
-@pytest.fixture(scope="module")
-def image(engine: ce.Engine, request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> str:
+def built(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> ce.Built:
+    """The image, built by the first engine that can (docker if its daemon can build here, else buildah)."""
+    engines = ce.candidates()
+    if not engines:
+        pytest.skip("no container builder: no docker engine that can build here and buildah is not installed")
     log_path = tmp_path_factory.mktemp("container") / "build.log"
     with log_path.open("w") as log:
         try:
-            if ce.trim_store(engine):
-                _report(request, "emptied the oversized build store; building from the cached base tarball")
-            t0 = time.monotonic()
-            base = ce.base_image(engine, log)
-            base_s = time.monotonic() - t0
-            build_s = ce.build(engine, base, log=log)
+            result = ce.build_with_fallback(engines, log)
         except ce.EngineError as exc:
             pytest.fail(f"image build failed ({exc}); full log: {log_path}\n{ce._tail(log_path.read_text(), 80)}")
-    size = ce.image_size(engine)
-    _report(request, f"engine: {engine.describe()}")
-    _report(request, f"build: {' '.join(ce.build_command(engine, base))}")
-    _report(request, f"base image {base}: {base_s:.0f} s; image build {build_s:.0f} s; size {size / 1e6:.0f} MB")
+    for failure in result.failed:
+        _report(request, f"could not build with {failure.splitlines()[0]}; the next engine took over")
+    if result.trimmed:
+        _report(request, "emptied the oversized build store; building from the cached base tarball")
+    size = ce.image_size(result.engine)
+    _report(request, f"engine: {result.engine.describe()}")
+    _report(request, f"build: {' '.join(ce.build_command(result.engine, result.base))}")
+    times = f"{result.base_s:.0f} s; image build {result.build_s:.0f} s"
+    _report(request, f"base image {result.base}: {times}; size {size / 1e6:.0f} MB")
+    return result
+
+
+@pytest.fixture(scope="module")
+def engine(built: ce.Built) -> ce.Engine:
+    return built.engine
+
+
+@pytest.fixture(scope="module")
+def image(built: ce.Built) -> str:
     return ce.IMAGE
 
 
