@@ -53,16 +53,22 @@ default-archive: $(VENV)/.full
 # ones). torch stays $(TORCH_SPEC), the CPU build (any other pulls CUDA); no [peers].
 # When to run it and how to bump the pins: docs/deploy.md#dependencies-ranges-and-pins.
 LATEST_VENV ?= .venv-latest
-FAST_TESTS ?= -m "not slow and not container and not browser"
+# test_pins_match_this_venv compares the pins with the venv the tests run in: here, by design, newer.
+FAST_TESTS ?= -m "not slow and not container and not browser" \
+	--deselect tests/deploy/test_constraints.py::test_pins_match_this_venv
 
+# $(TORCH_SPEC) goes into the eager upgrade as a requirement too: without it pip replaces it with the
+# newest torch the [train] range allows, a CUDA build (2.14.1: 6.8 GB of nvidia-* wheels); the grep
+# fails the target if one came in all the same.
 check-latest:
 	rm -rf $(LATEST_VENV)
 	$(PY) -m venv $(LATEST_VENV)
 	$(LATEST_VENV)/bin/pip install --quiet --upgrade pip
 	$(LATEST_VENV)/bin/pip install --quiet "$(TORCH_SPEC)"
-	$(LATEST_VENV)/bin/pip install --quiet --upgrade --upgrade-strategy eager -e '.[train,dev]'
+	$(LATEST_VENV)/bin/pip install --quiet --upgrade --upgrade-strategy eager -e '.[train,dev]' "$(TORCH_SPEC)"
 	$(LATEST_VENV)/bin/pip freeze --exclude-editable > $(LATEST_VENV)/freeze.txt
-	$(LATEST_VENV)/bin/python -c "import mujoco; print('check-latest: mujoco', mujoco.__version__)"
+	$(LATEST_VENV)/bin/python -c "import mujoco, torch; print('check-latest: mujoco', mujoco.__version__, 'torch', torch.__version__)"
+	! grep -q '^nvidia-' $(LATEST_VENV)/freeze.txt
 	$(LATEST_VENV)/bin/pytest -q $(FAST_TESTS) -p no:cacheprovider
 
 clean-venv:
