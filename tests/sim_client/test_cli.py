@@ -52,7 +52,8 @@ def test_sim_render_writes_a_png(tmp_path: Path) -> None:
 
     img = Image.open(out)
     assert img.size == (320, 240)
-    assert len(set(img.getdata())) > 50  # a real scene, not a blank frame
+    colors = img.getcolors(maxcolors=320 * 240)  # getdata() is deprecated from Pillow 13
+    assert colors is not None and len(colors) > 50  # a real scene, not a blank frame
 
 
 def test_sim_bench_reports_steps_per_second(tmp_path: Path) -> None:
