@@ -459,6 +459,8 @@ class ControlCore:
                     quit_ = True
                 else:
                     self.apply(command, out)
+            if quit_:
+                return  # no further tick: the arm stays where the interface last saw it
             self.poll_loads(out)
             if commands.closed and not orphaned:
                 log.critical("control core: the interface process is gone; braking, then exiting")
@@ -470,8 +472,6 @@ class ControlCore:
                     self.counts["dropped_reports"] += 1
             except ChannelClosedError:
                 commands.closed = True
-            if quit_:
-                return
             if orphaned:
                 orphaned += 1
                 if report.at_rest or orphaned > ORPHAN_BRAKE_TICKS:

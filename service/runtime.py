@@ -278,10 +278,14 @@ class Runtime:
         self._stopping = True
         self._send(Brake("shutdown"))
         self._set_run("stopped")
+        at_rest = False
         for _ in range(brake_ticks):
-            if not self.core.alive or max(abs(v) for v in self.snapshot.joint_vel) < 1e-3:
+            at_rest = max(abs(v) for v in self.snapshot.joint_vel) < 1e-3
+            if not self.core.alive or at_rest:
                 break
             await asyncio.sleep(self.settings.control_period)
+        # Quit: the core runs no tick after it, so the arm stays as last reported (a tick or two
+        # still in flight may show the braked arm's last micro-motion; "at rest" is judged here).
         await self.core.stop()
         self.metrics.loop_running.set(0)
         if self._tasks:  # audit records of the last switches
@@ -289,7 +293,7 @@ class Runtime:
         log.info(
             "control loop stopped after %d ticks; arm at rest: %s",
             self.counts["ticks"],
-            max(abs(v) for v in self.snapshot.joint_vel) < 1e-3,
+            at_rest or max(abs(v) for v in self.snapshot.joint_vel) < 1e-3,
         )
 
     # --- the state record -------------------------------------------------------------
