@@ -1,8 +1,10 @@
 """Export a training run's Pareto archive as ONNX policies plus a manifest.
 
 Each distinct actor snapshot becomes one ONNX file (opset 18): input `obs`
-(batch x observation), output `action` (batch x 10), with the observation
-normalisation and the tanh bound inside the graph. Entries that share a
+(batch x observation), output `action` (batch x 5), with the observation
+normalisation and the tanh bound inside the graph; a constant set point is
+written as the constant it computes (a few kB, not the 0.6 MB MLP that
+multiplies its output by zero). Entries that share a
 snapshot share the file and differ only in their conditioning weights, which
 the service writes into the observation. Export checks torch/ONNX Runtime
 parity on 1,000 random observations per file.
@@ -33,7 +35,7 @@ from policy_store.manifest import (
     write_manifest,
 )
 from sim_client import layout
-from training.nets import Actor
+from training.nets import Actor, ConstantActor
 
 PARITY_TOLERANCE = 1e-5
 PARITY_SAMPLES = 1000
@@ -62,12 +64,17 @@ def source_commit() -> str:
 
 
 def export_actor(actor: Actor, path: Path) -> None:
-    """Write one actor as an ONNX graph with a dynamic batch dimension."""
+    """Write one actor as an ONNX graph with a dynamic batch dimension.
+
+    A constant actor (a set point) is written as the constant it computes; `parity`
+    still compares the file with the whole actor.
+    """
     actor = actor.eval()
+    module: torch.nn.Module = ConstantActor(actor) if actor.is_constant() else actor
     example = torch.zeros(1, layout.OBSERVATION.size)
     batch = torch.export.Dim("batch", min=1, max=4096)
     torch.onnx.export(
-        actor,
+        module,
         (example,),
         str(path),
         input_names=["obs"],

@@ -87,6 +87,15 @@ class Actor(nn.Module):
         a = torch.tanh(self.setpoint_logit(obs[..., W_SLICE]) + self.body[-1](h))
         return a, h
 
+    def is_constant(self) -> bool:
+        """True when both last layers are zero: the actor is tanh(prior) whatever the observation."""
+        with torch.no_grad():
+            return all(
+                not torch.any(last.weight) and not torch.any(last.bias)
+                for last in (self.setpoint[-1], self.body[-1])
+                if isinstance(last, nn.Linear)
+            )
+
     def make_constant(self, action: NDArray[np.floating]) -> Actor:
         """Turn this actor into the constant policy `action` (weight-blind), in place."""
         with torch.no_grad():
@@ -97,6 +106,26 @@ class Actor(nn.Module):
                 last.weight.zero_()
                 last.bias.zero_()
         return self
+
+
+class ConstantActor(nn.Module):
+    """What a constant actor computes, without the layers that multiply by zero.
+
+    A constant set point exported as the whole Actor runs three 256-wide layers
+    whose output is discarded; at a decision every 5 ticks their 0.6 MB of weights
+    are cold in the cache, which cost 0.3 ms per decision on this machine.
+    """
+
+    def __init__(self, actor: Actor) -> None:
+        super().__init__()
+        if not actor.is_constant():
+            raise ValueError("the actor depends on its observation: export it whole")
+        self.register_buffer("constant", torch.tanh(actor.prior_logit.detach().clone()))
+
+    constant: torch.Tensor
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.constant.expand(obs.shape[0], -1)
 
 
 class EnsembleLinear(nn.Module):

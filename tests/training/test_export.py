@@ -65,6 +65,25 @@ def test_exported_graph_matches_torch_on_random_observations(tmp_path: Path) -> 
     assert out.type.tensor_type.shape.dim[1].dim_value == layout.ACTION.size
 
 
+def test_a_constant_actor_is_exported_as_its_constant(tmp_path: Path) -> None:
+    import onnx
+    import onnxruntime as ort
+
+    action = np.linspace(-0.6, 0.6, layout.ACTION.size)
+    actor = Actor().make_constant(action)
+    assert actor.is_constant() and not Actor(prior=np.zeros(layout.ACTION.size)).is_constant()
+    path = tmp_path / "c.onnx"
+    export_actor(actor, path)
+    assert parity(actor, path, n=1000) <= 1e-6  # against the whole actor, not the folded module
+    model = onnx.load(str(path))
+    assert not any(n.op_type in ("Gemm", "MatMul") for n in model.graph.node)
+    assert model.graph.output[0].type.tensor_type.shape.dim[1].dim_value == layout.ACTION.size
+    sess = ort.InferenceSession(str(path))
+    for batch in (1, 7):
+        out = sess.run(["action"], {"obs": random_observations(batch)})[0]
+        np.testing.assert_allclose(out, np.tile(action, (batch, 1)), atol=1e-6)
+
+
 def test_actions_are_bounded_inside_the_graph(tmp_path: Path) -> None:
     import onnxruntime as ort
 
