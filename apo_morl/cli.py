@@ -32,6 +32,7 @@ bench_app = typer.Typer(no_args_is_help=True, help="Benchmarks that print number
 bench_app.command("store")(store_cli.store)
 bench_app.command("latency")(service_cli.latency)
 bench_app.command("stress")(service_cli.stress)
+bench_app.command("soak")(service_cli.soak)
 app.add_typer(bench_app, name="bench")
 app.add_typer(security_cli.certs, name="certs")
 app.add_typer(security_cli.keys, name="keys")

@@ -213,6 +213,22 @@ def stress(
         raise typer.Exit(1) from exc
 
 
+def soak(
+    minutes: Annotated[float, typer.Option(help="length of the run, min")] = 30.0,
+    archive: Annotated[Path | None, typer.Option(help="archive to serve (default: the embedded one)")] = None,
+    json_out: Annotated[Path | None, typer.Option("--json", help="write the raw figures here")] = None,
+) -> None:
+    """A long run of REST pollers and OPC UA clients that subscribe and drop: memory and deadlines."""
+    from service.soak import main
+
+    logging.getLogger("asyncua").setLevel(logging.CRITICAL)
+    try:
+        main(minutes, archive, json_out)
+    except (RuntimeError, OSError) as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(1) from exc
+
+
 def audit_verify(
     data_dir: Annotated[
         Path, typer.Option(envvar="APO_DATA_DIR", help="the service's data directory (holds audit.db)")
