@@ -175,7 +175,7 @@ class RacingArchive:
         rows = []
         for g, e in self.filled:
             mean, ci = e.estimate()
-            kpis = _mean_kpis([ep.kpis for ep in e.measured.episodes])
+            kpis = mean_kpis([ep.kpis for ep in e.measured.episodes])
             rows.append(
                 {
                     "grid": g,
@@ -195,7 +195,7 @@ class RacingArchive:
         return rows
 
 
-def _mean_kpis(rows: list[dict[str, Any]]) -> dict[str, float | None]:
+def mean_kpis(rows: list[dict[str, Any]]) -> dict[str, float | None]:
     keys = sorted({k for r in rows for k in r})
     out: dict[str, float | None] = {}
     for k in keys:

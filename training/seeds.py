@@ -5,7 +5,11 @@ also judges it:
 
 - training episodes: below 10 000 (`train_seed`);
 - selection (the archive's racing and the baselines' final re-evaluation):
-  20 000 - 29 999, the same seeds for every candidate (common random numbers);
+  20 000 - 20 099, the same seeds for every candidate (common random numbers).
+  The racing and the pymoo baselines' re-evaluation use its first 10
+  (`RACING_SEEDS`); APO-MORL's certification (training.certify) uses
+  20 010 - 20 039 (`CERTIFICATION_SEEDS`), held out from the racing: the
+  estimate an entry stores comes from episodes that did not choose it;
 - test (the comparison and the calibration check): 60 000 and up, never used
   for anything else. The range 10 000 - 19 999 held the test seeds of the
   first comparison; it is retired rather than reused.
@@ -17,6 +21,11 @@ from typing import Final
 
 TRAIN_LIMIT: Final = 10_000
 SELECTION_SEEDS: Final = tuple(range(20_000, 20_100))
+#: The racing's seeds at the default 10 selection episodes (ApoMorlConfig.archive_episodes).
+RACING_SEEDS: Final = SELECTION_SEEDS[:10]
+#: Held-out seeds of the certification after the race: inside the selection band, after the
+#: racing's. The first 10 give an entry's stored estimate; all 30 screen it for collisions.
+CERTIFICATION_SEEDS: Final = tuple(range(20_010, 20_040))
 TEST_SEEDS: Final = tuple(range(60_000, 60_100))
 #: The default archive's calibration check: fresh seeds beyond the test range.
 CALIBRATION_SEEDS: Final = tuple(range(70_000, 70_100))

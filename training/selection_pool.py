@@ -11,7 +11,7 @@ order, exactly as one process would have produced them.
 from __future__ import annotations
 
 import multiprocessing as mp
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from typing import Any
 
@@ -76,13 +76,20 @@ class SelectionPool:
 
     def run(self, spec: PolicySpec, weights: NDArray[np.float64], seeds: Sequence[int]) -> list[EpisodeResult]:
         """One episode per seed, in seed order."""
+        return list(self.run_iter(spec, weights, seeds))
+
+    def run_iter(self, spec: PolicySpec, weights: NDArray[np.float64], seeds: Sequence[int]) -> Iterator[EpisodeResult]:
+        """One episode per seed, yielded in seed order as each is done (for a progress bar)."""
         if self._pool is None or len(seeds) <= 1:
             # A single seed is not worth a round trip to a worker.
             if self._cell is None:
                 self._cell = Cell(self._config)
-            return [run_one(spec, weights, s, self._cell) for s in seeds]
+            for s in seeds:
+                yield run_one(spec, weights, s, self._cell)
+            return
         futures = [self._pool.submit(run_one, spec, weights, s) for s in seeds]
-        return [f.result() for f in futures]
+        for f in futures:
+            yield f.result()
 
     def close(self) -> None:
         if self._pool is not None:
