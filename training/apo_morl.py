@@ -14,6 +14,10 @@ state-dependent part, pulled towards the stage 2 set point for its weights;
 every `archive_every` episodes the actor, conditioned on some grid preferences,
 is raced into the archive (training.racing), and at the end on all of them.
 
+Certification (training.certify): every policy of the finished archive runs on
+held-out seeds; those episodes give the stored estimates, and a policy that
+collides in any is replaced by the scripted set point.
+
 Every episode of training and selection runs through sim_client.control, as the
 service runs a policy.
 """
@@ -40,13 +44,14 @@ from sim_client.config import CellConfig
 from sim_client.env import SortingCellEnv
 from sim_client.scripted import scripted_action
 from training.agent import ApoMorlAgent
+from training.certify import Certification, certify_rows
 from training.config import ApoMorlConfig
 from training.evaluate import archive_grid, hypervolume
 from training.nets import Actor
 from training.preferences import AdaptivePreferences, project_to_simplex_with_floor, sample_episode_weights
 from training.racing import Candidate, Episode, RacingArchive
 from training.replay import PrioritizedReplay
-from training.seeds import SELECTION_SEEDS, train_seed
+from training.seeds import CERTIFICATION_SEEDS, SELECTION_SEEDS, train_seed
 from training.selection_pool import PolicySpec, SelectionPool
 from training.setpoints import ScoreModel, best_for, candidate_pool, latin_hypercube, propose
 
@@ -158,6 +163,15 @@ class ApoMorlTrainer:
         self.selection = SelectionPool(self.cell_config, workers)
         self.grid = archive_grid()
         self.archive = RacingArchive(self.grid, SELECTION_SEEDS, cfg.archive_episodes, cfg.archive_screen)
+        self.certify_seeds = CERTIFICATION_SEEDS[: cfg.certify_episodes]
+        if cfg.certify_episodes and (
+            cfg.certify_episodes > len(CERTIFICATION_SEEDS) or set(self.certify_seeds) & set(self.archive.seeds)
+        ):
+            raise ValueError(
+                f"certify_episodes={cfg.certify_episodes} with archive_episodes={cfg.archive_episodes}: the "
+                f"certification needs up to {len(CERTIFICATION_SEEDS)} seeds that the race does not use"
+            )
+        self.certification: Certification | None = None
         self.selection_ticks = 0
         per_episode = ticks_per_episode(self.cell_config)
         self.total_ticks = cfg.max_ticks if cfg.max_ticks is not None else cfg.episodes * per_episode
@@ -474,6 +488,9 @@ class ApoMorlTrainer:
             if s.stage == 1:
                 self._stage2()
             self.offer_actor(range(len(self.grid)))
+            self.save_checkpoint()
+            if cfg.certify_episodes:
+                self.certify(progress)
             s.wall_s = time.perf_counter() - t_start
             self.save_checkpoint()
         finally:
@@ -482,8 +499,47 @@ class ApoMorlTrainer:
             self.selection.close()
         return self.write_outputs()
 
+    def certify(self, progress: bool = True) -> Certification:
+        """Run the finished archive's policies on the held-out seeds (training.certify)."""
+        scripted = self._constant(scripted_action(), "scripted")  # the fallback, as the race offered it
+        sids = self.archive.snapshots() | {scripted.snapshot}
+        specs = {sid: self._policy_spec(Candidate(sid)) for sid in sids}
+        bar = tqdm(disable=not progress, desc="certify", unit="episode", dynamic_ncols=True)
+
+        def tick(done: int, total: int) -> None:
+            bar.total = total
+            bar.update(done - bar.n)
+
+        t0 = time.perf_counter()
+        try:
+            cert = certify_rows(
+                self.archive.to_dict(),
+                specs,
+                self.selection.run_iter,
+                (scripted.snapshot, specs[scripted.snapshot]),
+                self.certify_seeds,
+                self.cfg.certify_estimate,
+                tick,
+            )
+        finally:
+            bar.close()
+        cert.report["wall_s"] = time.perf_counter() - t0
+        if not cert.uses_scripted:
+            self.state.snapshots.pop(scripted.snapshot, None)
+            self._constants.pop(scripted.snapshot, None)
+        log.info(
+            "certification: %d of %d policies removed for collisions, %d grid points on the scripted set point",
+            len(cert.report["removed"]),
+            cert.report["distinct_policies"],
+            len(cert.report["fallback_grids"]),
+        )
+        self.certification = cert
+        return cert
+
     def write_outputs(self) -> dict[str, Any]:
         s = self.state
+        # Every snapshot the race's archive or the certified one refers to (`apo-morl certify`
+        # can then run again from the race's rows).
         torch.save(s.snapshots, self.run_dir / "snapshots.pt")
         tm = self._timing
         summary = {
@@ -510,6 +566,10 @@ class ApoMorlTrainer:
             },
             "cell_config_hash": self.cell_config.config_hash(),
         }
+        if self.certification is not None:
+            summary["archive_race"] = summary["archive"]
+            summary["archive"] = self.certification.rows
+            summary["certification"] = self.certification.report
         (self.run_dir / "run.json").write_text(json.dumps(summary, indent=2, default=float))
         return summary
 

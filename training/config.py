@@ -93,6 +93,11 @@ class ApoMorlConfig:
     """selection episodes behind every stored estimate (common seeds for all candidates)."""
     archive_screen: int = 3
     """selection episodes after which a candidate behind the incumbent drops out."""
+    certify_episodes: int = 30
+    """held-out episodes (CERTIFICATION_SEEDS) screening each archive policy for collisions after
+    the race (training.certify); 0 turns the certification off."""
+    certify_estimate: int = 10
+    """of those, how many give each entry's stored mean and CI."""
     checkpoint_every: int = 20
     """episodes between checkpoints."""
     seed: int = 0

@@ -31,6 +31,7 @@ def config_for(req: TrainRequest) -> ApoMorlConfig:
         # Smoke budgets: exercise every code path in seconds.
         cfg.archive_episodes, cfg.archive_screen, cfg.archive_every = 2, 1, 1
         cfg.setpoint_initial, cfg.setpoint_batch, cfg.distill_steps, cfg.critic_warmup = 2, 2, 50, 20
+        cfg.certify_episodes, cfg.certify_estimate = 2, 2
     return apply_overrides(cfg, req.overrides)
 
 
@@ -66,11 +67,20 @@ def train(req: TrainRequest) -> Trained:
             "selection": "nearest",
             "learner": summary["learner"],
             "refused_for_collisions": summary["refused_for_collisions"],
+            "certification": _certification_brief(summary.get("certification")),
             "stored_estimates": stored_estimates(entries),
         },
         n_policies=len(entries),
         selection_ticks=summary["selection_ticks"],
     )
+
+
+def _certification_brief(report: dict[str, Any] | None) -> dict[str, Any] | None:
+    """What the certification removed and where the scripted set point stands in (training.certify)."""
+    if report is None:
+        return None
+    keys = ("seeds", "estimate_episodes", "removed", "fallback_grids", "left_out", "entries_after", "ticks")
+    return {k: report[k] for k in keys}
 
 
 def entry_label(i: int, e: dict[str, Any]) -> str:
