@@ -77,10 +77,16 @@ def test_the_seeds_are_disjoint_from_training_racing_test_and_assess() -> None:
     cert = set(CERTIFICATION_SEEDS)
     assert len(cert) == 30 and cert <= set(SELECTION_SEEDS)  # inside the selection band
     assert not cert & set(RACING_SEEDS)
-    assert RACING_SEEDS == SELECTION_SEEDS[:10]  # the racing's default 10 (archive_episodes)
+    assert SELECTION_SEEDS[:10] == RACING_SEEDS  # the racing's default 10 (archive_episodes)
     assert min(cert) >= TRAIN_LIMIT  # training seeds are below it
     assert not cert & set(TEST_SEEDS) and not cert & set(CALIBRATION_SEEDS)  # assess: 70 000 ..
-    assert CERTIFICATION_SEEDS == tuple(range(20_010, 20_040))
+    assert tuple(range(20_010, 20_040)) == CERTIFICATION_SEEDS
+    # What the racing and the pymoo baselines' re-evaluation take from the band by default.
+    from training.baselines.evolutionary import SELECTION_EPISODES
+    from training.config import ApoMorlConfig
+
+    race = RacingArchive(GRID, SELECTION_SEEDS, ApoMorlConfig().archive_episodes)
+    assert race.seeds == RACING_SEEDS and len(RACING_SEEDS) >= SELECTION_EPISODES
 
 
 def test_only_held_out_seeds_are_run_and_an_overlap_is_refused() -> None:
@@ -193,7 +199,8 @@ def test_a_conditioned_policy_is_certified_at_each_grid_point_it_holds() -> None
 
 
 def _tiny_run(run_dir: Path) -> None:
-    """A run.json + snapshots.pt of two constant set points, as the trainer writes them, on the smoke cell."""
+    """A run.json + snapshots.pt as the trainer writes them, on the smoke cell: two constant set points,
+    one holding both grid points, the other in snapshots.pt but holding none."""
     from training.nets import Actor
 
     cfg = CellConfig(time_cap=20.0)
@@ -201,7 +208,7 @@ def _tiny_run(run_dir: Path) -> None:
     actions = {3: scripted_action() * 0.9, 4: np.clip(scripted_action() + 0.1, -1, 1)}
     snaps = {sid: Actor(hidden).make_constant(a.astype(np.float64)).state_dict() for sid, a in actions.items()}
     rows = []
-    for g, sid in ((0, 3), (1, 4)):
+    for g, sid in ((0, 3), (1, 3)):
         rows.append(
             {
                 "grid": g,
@@ -238,7 +245,7 @@ def test_certify_run_rewrites_a_run_directory_on_real_episodes(tmp_path: Path) -
     run = json.loads((run_dir / "run.json").read_text())
     assert run["archive_race"] == before  # the race's rows, kept
     assert run["certification"]["seeds"] == list(seeds) == report["seeds"]
-    assert report["distinct_policies"] == 2 and report["episodes"] >= 4 and report["ticks"] > 0
+    assert report["distinct_policies"] == 1 and report["episodes"] >= 2 and report["ticks"] > 0
     clean = {p["snapshot"] for p in report["policies"] if p["certified"]}
     for row in run["archive"]:
         assert row["seeds"] == list(seeds) and row["episodes"] == 2 and row["collisions"] == 0
@@ -250,3 +257,40 @@ def test_certify_run_rewrites_a_run_directory_on_real_episodes(tmp_path: Path) -
     assert rerun["archive_race"] == before
     assert [r["mean"] for r in rerun["archive"]] == [r["mean"] for r in run["archive"]]  # episodes fixed by seed
     assert again["policies"] == report["policies"]
+
+
+def test_the_trainer_certifies_its_archive_and_export_records_it(tmp_path: Path) -> None:
+    from policy_store.manifest import read_manifest
+    from training.apo_morl import ApoMorlTrainer
+    from training.config import ApoMorlConfig
+    from training.export import export_run
+
+    cfg = ApoMorlConfig(
+        episodes=1, archive_episodes=2, archive_screen=1, certify_episodes=2, certify_estimate=2, actor_hidden=(16, 16)
+    )
+    trainer = ApoMorlTrainer(cfg, tmp_path / "run", CellConfig(time_cap=20.0), workers=1)
+    try:
+        trainer.archive.offer(trainer._constant(scripted_action() * 0.9, "setpoint1"), trainer._evaluate)
+        trainer._prune_snapshots()
+        cert = trainer.certify(progress=False)
+    finally:
+        trainer.selection.close()
+    summary = trainer.write_outputs()
+    assert summary["archive_race"] == trainer.archive.to_dict()
+    assert summary["certification"] is cert.report
+    assert all(r["seeds"] == list(CERTIFICATION_SEEDS[:2]) for r in summary["archive"])
+    # The scripted snapshot is kept only if a grid point fell back to it.
+    live = {int(r["snapshot"]) for r in summary["archive"]}
+    assert live <= set(trainer.state.snapshots) and (cert.uses_scripted or len(trainer.state.snapshots) == 1)
+    manifest = export_run(tmp_path / "run", tmp_path / "archive")
+    assert manifest.training["selection_seeds"] == [20_000, 20_001]
+    assert manifest.training["certification"]["estimate_seeds"] == list(CERTIFICATION_SEEDS[:2])
+    assert read_manifest(tmp_path / "archive" / "manifest.json").entries[0].episodes == 2
+
+
+def test_the_trainer_refuses_certification_seeds_the_race_uses(tmp_path: Path) -> None:
+    from training.apo_morl import ApoMorlTrainer
+    from training.config import ApoMorlConfig
+
+    with pytest.raises(ValueError, match="certif"):
+        ApoMorlTrainer(ApoMorlConfig(archive_episodes=15, actor_hidden=(16, 16)), tmp_path, workers=1)
