@@ -23,6 +23,7 @@ app = typer.Typer(
 )
 app.add_typer(sim_app, name="sim", help="Run, benchmark and render the simulated cell.")
 app.command("train")(training_cli.train)
+app.command("certify")(training_cli.certify)
 app.command("export")(training_cli.export)
 app.command("compare")(training_cli.compare)
 app.command("assess")(training_cli.assess)

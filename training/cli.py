@@ -1,4 +1,4 @@
-"""`apo-morl train | export | compare`. Heavy imports (torch, SB3, pymoo) happen inside the commands."""
+"""`apo-morl train | certify | export | compare | assess`. Heavy imports (torch, SB3, pymoo) happen inside."""
 
 from __future__ import annotations
 
@@ -81,6 +81,13 @@ def train(
         f"{algo} seed {seed}: trained on {trained.ticks} ticks in {trained.wall_s / 60:.1f} min; "
         f"{trained.n_policies} deployable policies"
     )
+    cert = trained.info.get("certification")
+    if cert:
+        removed = ", ".join(f"snapshot {m['snapshot']} ({m['collisions']} collisions)" for m in cert["removed"])
+        console.print(
+            f"certification on {len(cert['seeds'])} held-out seeds: removed {removed or 'none'}; "
+            f"{len(cert['fallback_grids'])} grid points on the scripted set point, {len(cert['left_out'])} left out"
+        )
     if not evaluate:
         return
     protocol = PROTOCOLS[budget or "small"]
@@ -101,6 +108,43 @@ def train(
         f"HV {metrics['hypervolume']:.4f} (pymoo {metrics['hypervolume_pymoo']:.4f}, Monte Carlo "
         f"{metrics['hypervolume_mc']:.4f}), EUM {metrics['eum']:.4f}, cardinality {metrics['cardinality']}"
     )
+
+
+def certify(
+    run_dir: Annotated[Path, typer.Argument(help="A finished APO-MORL run directory (run.json, snapshots.pt).")],
+    episodes: Annotated[
+        int, typer.Option(min=2, max=30, help="Held-out episodes (20010 ..) screening each policy for collisions.")
+    ] = 30,
+    estimate: Annotated[int, typer.Option(min=2, help="Of those, the episodes behind each stored estimate.")] = 10,
+    workers: Annotated[int, typer.Option(min=1, help="Worker processes.")] = 2,
+    progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
+) -> None:
+    """Certify a run's archive on held-out seeds: unbiased estimates, colliding policies replaced.
+
+    Rewrites RUN_DIR/run.json's archive (the race's rows stay as `archive_race`); export afterwards.
+    """
+    _need_train_extra()
+    from tqdm import tqdm
+
+    from training.certify import certify_run, format_report
+    from training.seeds import CERTIFICATION_SEEDS
+
+    if not (run_dir / "run.json").exists() or not (run_dir / "snapshots.pt").exists():
+        raise typer.BadParameter(f"{run_dir} has no run.json and snapshots.pt: train it first", param_hint="RUN_DIR")
+    if estimate > episodes:
+        raise typer.BadParameter(f"--estimate {estimate} exceeds --episodes {episodes}", param_hint="--estimate")
+    bar = tqdm(desc="certify", unit="episode", disable=not progress, dynamic_ncols=True)
+
+    def tick(done: int, total: int) -> None:
+        bar.total = total
+        bar.update(done - bar.n)
+
+    try:
+        report = certify_run(run_dir, workers, CERTIFICATION_SEEDS[:episodes], estimate, tick)
+    finally:
+        bar.close()
+    console.print(format_report(report))
+    console.print(f"rewrote {run_dir}/run.json (the race's rows kept as archive_race); export it next")
 
 
 def export(
