@@ -151,7 +151,8 @@ def export_run(run_dir: Path, out_dir: Path, hidden: tuple[int, ...] | None = No
             "wall_s": summary["wall_s"],
             "final_archive_hv": summary.get("final_archive_hv"),
             "selection_ticks": summary.get("selection_ticks"),
-            "selection_seeds": rows[0].get("seeds"),
+            "selection_seeds": (summary.get("archive_race") or rows)[0].get("seeds"),
+            "certification": _certification_brief(summary.get("certification")),
             "entry_kinds": {f"g{int(r.get('grid', i)):02d}": r.get("label", "") for i, r in enumerate(rows)},
             "parity_max_abs_error": max(e for _, _, e in files.values()),
             "run_dir": str(run_dir),
@@ -159,3 +160,16 @@ def export_run(run_dir: Path, out_dir: Path, hidden: tuple[int, ...] | None = No
     )
     write_manifest(manifest, out_dir / "manifest.json")
     return manifest
+
+
+def _certification_brief(report: dict[str, Any] | None) -> dict[str, Any] | None:
+    """The manifest's record of the certification (training.certify): seeds, what it removed, the fallback."""
+    if report is None:
+        return None
+    return {
+        "seeds": report["seeds"],
+        "estimate_seeds": report["estimate_seeds"],
+        "removed": report["removed"],
+        "fallback_grids": report["fallback_grids"],
+        "left_out": report["left_out"],
+    }
