@@ -7,7 +7,7 @@ BIN := $(VENV)/bin
 # The CPU build of PyTorch; any other spec pulls a multi-GB CUDA build.
 TORCH_SPEC ?= torch==2.13.0
 
-.PHONY: run test lint typecheck pytest clean-venv default-archive check-latest
+.PHONY: run test lint typecheck pytest clean-venv default-archive certify-default-archive check-latest
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -41,10 +41,18 @@ typecheck: $(VENV)/.full
 pytest: $(VENV)/.full
 	$(BIN)/pytest -q --durations=15
 
-# Train, export, then judge the archive on fresh seeds as deployed (calibration,
-# variance split, collisions); assess exits non-zero if any entry collides.
+# Train (the race, then the certification on held-out seeds: training/certify.py), export,
+# then judge the archive on fresh seeds as deployed (calibration, variance split,
+# collisions); assess exits non-zero if any entry collides.
 default-archive: $(VENV)/.full
 	$(BIN)/apo-morl train --algo apo-morl --seed 0 --out runs/default --no-evaluate
+	$(BIN)/apo-morl export runs/default --out policy_store/default_archive
+	$(BIN)/apo-morl assess policy_store/default_archive --seeds 30 --out docs/results/default_archive_assess.json
+
+# The same without retraining: certify the existing runs/default (a run trained before the
+# certification stage; certifying again starts from the race's rows), export, assess.
+certify-default-archive: $(VENV)/.full
+	$(BIN)/apo-morl certify runs/default
 	$(BIN)/apo-morl export runs/default --out policy_store/default_archive
 	$(BIN)/apo-morl assess policy_store/default_archive --seeds 30 --out docs/results/default_archive_assess.json
 
