@@ -501,7 +501,9 @@ class ApoMorlTrainer:
 
     def certify(self, progress: bool = True) -> Certification:
         """Run the finished archive's policies on the held-out seeds (training.certify)."""
-        scripted = self._constant(scripted_action(), "scripted")  # the fallback, as the race offered it
+        # The fallback, as the race offered it: its entry if it holds one, else a new snapshot.
+        held = next((e.candidate for _, e in self.archive.filled if e.candidate.label == "scripted"), None)
+        scripted = held or self._constant(scripted_action(), "scripted")
         sids = self.archive.snapshots() | {scripted.snapshot}
         specs = {sid: self._policy_spec(Candidate(sid)) for sid in sids}
         bar = tqdm(disable=not progress, desc="certify", unit="episode", dynamic_ncols=True)
@@ -524,7 +526,7 @@ class ApoMorlTrainer:
         finally:
             bar.close()
         cert.report["wall_s"] = time.perf_counter() - t0
-        if not cert.uses_scripted:
+        if held is None and not cert.uses_scripted:
             self.state.snapshots.pop(scripted.snapshot, None)
             self._constants.pop(scripted.snapshot, None)
         log.info(

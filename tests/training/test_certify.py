@@ -175,6 +175,17 @@ def test_a_colliding_scripted_fallback_leaves_the_grid_points_out() -> None:
     assert "left out" in format_report(cert.report)
 
 
+def test_a_scripted_entry_already_in_the_archive_is_the_fallback_without_running_it_again() -> None:
+    world = World({2: 0.6, SCRIPTED_SID: 0.4})
+    rows = raced(world, [2])
+    rows[1] = {**rows[1], "snapshot": SCRIPTED_SID, "label": SCRIPTED_LABEL}
+    world.collide[2] = {CERTIFICATION_SEEDS[12]}
+    cert = certify(world, rows)
+    assert [r["snapshot"] for r in cert.rows] == [SCRIPTED_SID] * 3
+    assert cert.rows[1]["race"] is not None and cert.rows[0]["race"] is None  # its own entry keeps its race
+    assert sorted(sid for sid, _ in world.runs) == [2, SCRIPTED_SID]
+
+
 def test_no_fallback_no_scripted_episodes() -> None:
     world = World({1: 0.5, SCRIPTED_SID: 0.4})
     cert = certify(world, raced(world, [1]))
