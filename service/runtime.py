@@ -13,6 +13,7 @@ import asyncio
 import contextlib
 import copy
 import logging
+import threading
 import time
 from collections import deque
 from collections.abc import Callable, Mapping, Sequence
@@ -39,7 +40,8 @@ from sim_client.safety import zone
 
 log = logging.getLogger(__name__)
 
-Interface = Literal["rest", "opcua", "ui", "system"]
+Interface = Literal["rest", "opcua", "ui", "stop", "system"]
+"""`stop`: the stop port (service/stop_port.py), a listener of its own for stops and e-stops."""
 ControlCommand = Literal["start", "stop", "estop", "reset"]
 WINDOW = 2400  # ticks kept for the rolling loop statistics (2 min at 20 Hz)
 SAMPLES = 24_000  # raw tick samples kept for the benchmark (20 min at 20 Hz)
@@ -68,6 +70,23 @@ class ControlOutcome:
     audit_error: str | None = None
     version: int = 0
     """the state record's version after the command."""
+
+
+@dataclass
+class Halt:
+    """A stop or e-stop sent to the core, until a report shows it run (then its halt sample)."""
+
+    halt: int  # the runtime's count of halts: the stop port answers with it
+    command: str
+    received: float  # time.monotonic()
+    target: RunState
+    interface: Interface
+    version: int | None = None  # the record's version after it; set on the event loop
+    sample: dict[str, Any] | None = None
+
+
+class ShuttingDownError(Exception):
+    """The service is shutting down: the arm is already braking, the core is about to quit."""
 
 
 @dataclass
@@ -160,6 +179,12 @@ class Runtime:
         self.pending: PendingSwitch | None = None
         self._changes = asyncio.Lock()  # validate, audit, apply: one change at a time
         self._halts = 0  # stops and e-stops so far: a start or reset recorded meanwhile is not applied
+        # Run-state commands come from the event loop and from the stop port's threads. Under this
+        # lock: a Run command's send, `_halts`, `_run_sent` and `_run_seq`, so a start that checked
+        # for stops can never be sent after a stop it did not see. Held for a pipe write, no more.
+        self._run_lock = threading.RLock()
+        self._run_sent: RunState = self.record.run  # the run state last sent to the core
+        self._run_seq = 0  # Run commands sent so far
         self.snapshot = TickSnapshot()
         self.listeners: list[Callable[[TickSnapshot], None]] = []
         self.core: CoreProcess | None = None
@@ -180,8 +205,10 @@ class Runtime:
         # Raw samples for the latency benchmark: 20 minutes of ticks, the last 5000 switches.
         self.samples: deque[tuple[int, float, float, float, bool]] = deque(maxlen=SAMPLES)
         self.switch_samples: deque[tuple[int, str, float]] = deque(maxlen=5000)
-        # Stops and e-stops: (version, command, received, target state) until a report shows them run.
-        self._halts_waiting: list[tuple[int, str, float, RunState]] = []
+        # Stops and e-stops until a report shows them run; the stop port's threads append to
+        # `_halts_sent` (a deque: thread-safe), the event loop moves them to `_halts_waiting`.
+        self._halts_waiting: list[Halt] = []
+        self._halts_sent: deque[Halt] = deque()
         self.halt_samples: deque[dict[str, Any]] = deque(maxlen=1000)
         # ticks, late, missed and fallbacks are the core's own counts, as of its last report.
         self.counts = {
@@ -275,7 +302,8 @@ class Runtime:
         """Protective stop: brake the arm over a few ticks, then end the core."""
         if self.core is None:
             return
-        self._stopping = True
+        with self._run_lock:  # no stop-port thread writes to the core's pipe after this
+            self._stopping = True
         self._send(Brake("shutdown"))
         self._set_run("stopped")
         at_rest = False
@@ -312,9 +340,12 @@ class Runtime:
 
     def _set_run(self, run: RunState) -> None:
         """A run-state change: no await, so it lands between any two other commands."""
-        if run != self.record.run:
-            self.record = self.record.next(run=run)
-        self._send(Run(run))
+        with self._run_lock:
+            if run != self.record.run:
+                self.record = self.record.next(run=run)
+            self._run_sent = run
+            self._run_seq += 1
+            self._send(Run(run))
         self.metrics.estop.set(1 if run == "estop" else 0)
 
     # --- requests ------------------------------------------------------------------
@@ -510,7 +541,7 @@ class Runtime:
             self.reject(actor.interface)
             raise InputError(f"unknown command {command!r}")
         async with self._changes:
-            old = self.state
+            old = self._run_sent  # a stop-port e-stop counts before the loop has recorded it
             if command == "start":
                 if old == "estop":
                     self.reject(actor.interface)
@@ -520,7 +551,11 @@ class Runtime:
                 new = "stopped" if old == "estop" else old
             halts = self._halts
             await self._audit(actor, command, old, new)
-            if self._halts != halts:
+            with self._run_lock:  # check and send at once: a stop port thread cannot slip between
+                overtaken = self._halts != halts
+                if not overtaken:
+                    self._set_run(new)
+            if overtaken:
                 # A stop or e-stop came in while this was being recorded: it wins.
                 with contextlib.suppress(AuditUnavailableError):
                     await self._audit(actor, "aborted", command, self.state, detail="a stop arrived first")
@@ -528,18 +563,20 @@ class Runtime:
                 raise InputError(
                     f"a stop arrived while the {command} was being recorded; the {command} was not applied"
                 )
-            self._set_run(new)
             return ControlOutcome(new, version=self.record.version)
 
     async def _halt(self, command: ControlCommand, actor: Actor) -> ControlOutcome:
         """Stop first, then record: a stop never waits on, or fails with, the audit log."""
         received = time.monotonic()
-        old = self.state
-        new: RunState = "estop" if command == "estop" or old == "estop" else "stopped"
-        self._set_run(new)
+        with self._run_lock:
+            old = self._run_sent
+            new: RunState = "estop" if command == "estop" or old == "estop" else "stopped"
+            self._halts += 1
+            halt = Halt(self._halts, command, received, new, actor.interface)
+            self._set_run(new)
         version = self.record.version
-        self._halts_waiting.append((version, command, received, new))
-        self._halts += 1
+        halt.version = version
+        self._halts_waiting.append(halt)
         task = asyncio.ensure_future(self._audit(actor, command, old, new))
         done, _ = await asyncio.wait({task}, timeout=HALT_AUDIT_TIMEOUT)
         what = "emergency stop" if command == "estop" else "stop"
@@ -554,6 +591,61 @@ class Runtime:
         message = f"{error}; the {what} took effect but is not in the audit log"
         log.critical("%s by %s (%s): %s", what, actor.name, actor.interface, message)
         return ControlOutcome(new, message, version)
+
+    def halt_now(self, command: ControlCommand, actor: Actor, loop: asyncio.AbstractEventLoop) -> tuple[RunState, int]:
+        """A stop or e-stop from a thread other than the event loop's (the stop port): (state, halt).
+
+        The Run command is in the core's pipe when this returns (one atomic frame write, like
+        brake_now); the loop has not been waited on. The record, the state gauge and the audit
+        row follow on the loop (`_halted`): a stop never waits on, or fails with, the audit log.
+        The core applies it at its next tick, and the halt sample appears under `halt`.
+        ShuttingDownError during shutdown (the arm is braking anyway), CoreError if the core has gone.
+        """
+        if command not in HALTS:
+            raise InputError(f"not a stop: {command!r}")
+        received = time.monotonic()
+        with self._run_lock:
+            if self._stopping:
+                raise ShuttingDownError("the service is shutting down: the arm is already braking")
+            old = self._run_sent
+            new: RunState = "estop" if command == "estop" or old == "estop" else "stopped"
+            self._halts += 1
+            halt = Halt(self._halts, command, received, new, actor.interface)
+            self._halts_sent.append(halt)  # before the send: the report of the tick that runs it finds it
+            if self.core is not None:
+                self.core.send(Run(new))  # CoreError if it has gone
+            self._run_sent = new
+            self._run_seq += 1
+            seq = self._run_seq
+            with contextlib.suppress(RuntimeError):  # a closed loop: the stop took effect all the same
+                loop.call_soon_threadsafe(self._halted, halt, actor, old, seq)
+        return new, halt.halt
+
+    def _halted(self, halt: Halt, actor: Actor, old: RunState, seq: int) -> None:
+        """The event loop's part of a stop-port halt: the record (unless a later run command has
+        already replaced the state), the gauge, then the audit row in the background."""
+        new = halt.target
+        if seq == self._run_seq and new != self.record.run:
+            self.record = self.record.next(run=new)
+            self.metrics.estop.set(1 if new == "estop" else 0)
+        halt.version = self.record.version
+        if halt.sample is not None:
+            halt.sample["version"] = halt.version
+        self._background(self._audit_halt(halt, actor, old))
+
+    async def _audit_halt(self, halt: Halt, actor: Actor, old: RunState) -> None:
+        what = "emergency stop" if halt.command == "estop" else "stop"
+        try:
+            await self._audit(actor, halt.command, old, halt.target, detail=f"stop port, halt {halt.halt}")
+        except AuditUnavailableError as exc:
+            log.critical(
+                "%s by %s (%s): %s; the %s took effect but is not in the audit log",
+                what,
+                actor.name,
+                actor.interface,
+                exc,
+                what,
+            )
 
     async def _core_load(self, path: Path) -> None:
         """Have the core load an archive before anything refers to it (ArchiveError if it cannot)."""
@@ -772,6 +864,8 @@ class Runtime:
                 )
             )
         snap = report.snapshot
+        while self._halts_sent:
+            self._halts_waiting.append(self._halts_sent.popleft())
         if self._halts_waiting:
             self._halts_run(report)
         snap.loop = self.loop_stats()
@@ -794,21 +888,22 @@ class Runtime:
     def _halts_run(self, report: Report) -> None:
         """Stops that this tick ran: the first tick started after the request, in the stop's state."""
         waiting = []
-        for version, command, received, target in self._halts_waiting:
-            if report.started >= received and report.snapshot.state == target:
-                latency = report.started - received
-                self.metrics.halt_latency.labels(command=command).observe(latency)
-                self.halt_samples.append(
-                    {
-                        "version": version,
-                        "command": command,
-                        "received": received,
-                        "applied": report.started,
-                        "latency_s": latency,
-                    }
-                )
-            elif time.monotonic() - received < 10.0:  # a stop overtaken by a start never shows: forget it
-                waiting.append((version, command, received, target))
+        for h in self._halts_waiting:
+            if report.started >= h.received and report.snapshot.state == h.target:
+                latency = report.started - h.received
+                self.metrics.halt_latency.labels(command=h.command).observe(latency)
+                h.sample = {
+                    "version": h.version,  # None until the loop recorded a stop-port halt (filled in then)
+                    "command": h.command,
+                    "received": h.received,
+                    "applied": report.started,
+                    "latency_s": latency,
+                    "halt": h.halt,
+                    "interface": h.interface,
+                }
+                self.halt_samples.append(h.sample)
+            elif time.monotonic() - h.received < 10.0:  # a stop overtaken by a start never shows: forget it
+                waiting.append(h)
         self._halts_waiting = waiting
 
     def _background(self, coro: Any) -> None:

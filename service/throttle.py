@@ -6,10 +6,12 @@ otherwise the answer itself would tell a guesser which guess was right. Each
 further lockout of the same client doubles, up to a cap. A success clears
 nothing: a guesser sharing an address with a working client (NAT, a proxy) must
 not have its count reset by the other's logins; failures age out of the window.
+The REST throttle is also used by the stop port's threads, so its methods take a lock.
 """
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -45,14 +47,20 @@ class FailureThrottle:
         self.max_lockout_s = max_lockout_s
         self._clock = clock
         self._clients: dict[str, _Client] = {}
+        self._lock = threading.Lock()
 
     def retry_after(self, client: str) -> float:
         """Seconds until `client` may try again; 0 when it may try now."""
-        c = self._clients.get(client)
-        return 0.0 if c is None else max(0.0, c.locked_until - self._clock())
+        with self._lock:
+            c = self._clients.get(client)
+            return 0.0 if c is None else max(0.0, c.locked_until - self._clock())
 
     def failure(self, client: str) -> float:
         """Count one failure; returns the lockout it starts, s (0 when none starts)."""
+        with self._lock:
+            return self._failure(client)
+
+    def _failure(self, client: str) -> float:
         now = self._clock()
         c = self._clients.get(client)
         if c is None:
@@ -73,11 +81,12 @@ class FailureThrottle:
 
     def first_refusal(self, client: str) -> bool:
         """True once per lockout: for the one audit row of the attempts a lockout refuses."""
-        c = self._clients.get(client)
-        if c is None or c.noted:
-            return False
-        c.noted = True
-        return True
+        with self._lock:
+            c = self._clients.get(client)
+            if c is None or c.noted:
+                return False
+            c.noted = True
+            return True
 
     def _prune(self, now: float) -> None:
         if len(self._clients) < MAX_CLIENTS:

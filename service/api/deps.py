@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import logging
 import math
-from typing import Annotated
+from dataclasses import dataclass, field
+from typing import Annotated, Any
 
 from fastapi import Depends, HTTPException, Request, status
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
@@ -35,34 +36,58 @@ class KeyRefusedError(Exception):
         self.retry_after = retry_after
 
 
-async def authenticate(state: object, key: str, client: str, interface: str) -> Role:
-    """The role of `key` presented by `client`, or KeyRefusedError; failures are counted, audited and throttled.
+@dataclass
+class KeyCheck:
+    """What `check_key` found: the role, or the refusal; and the audit rows it calls for, in order."""
+
+    role: Role | None = None
+    refusal: KeyRefusedError | None = None
+    rows: list[dict[str, Any]] = field(default_factory=list)
+    """keyword arguments of AuditLog.record."""
+
+
+def check_key(state: object, key: str, client: str, interface: str) -> KeyCheck:
+    """The lookup and throttling of `authenticate`, without its awaits: the stop port runs it on
+    its own threads (the throttle takes a lock) and leaves the audit rows to the event loop.
 
     A locked-out client is refused before its key is looked at, so a guess gets the same answer
     whether or not it was right.
     """
-    runtime: Runtime = state.runtime  # type: ignore[attr-defined]
     throttle: FailureThrottle = state.key_throttle  # type: ignore[attr-defined]
+    out = KeyCheck()
     wait = throttle.retry_after(client)
     if wait > 0:
-        runtime.reject(interface)  # type: ignore[arg-type]
         secs = math.ceil(wait)
         if throttle.first_refusal(client):  # one row per lockout, not one per attempt
             why = f"client {client} locked out for {secs} s more; further attempts until then get no row"
-            await runtime.audit.record(client, "none", interface, "login_throttled", detail=why)
-        raise KeyRefusedError(429, f"too many unknown API keys from {client}: try again in {secs} s", secs)
+            out.rows.append(dict(actor=client, role="none", interface=interface, action="login_throttled", detail=why))
+        out.refusal = KeyRefusedError(429, f"too many unknown API keys from {client}: try again in {secs} s", secs)
+        return out
     ring, note = state.key_source.current()  # type: ignore[attr-defined]
     if note is not None:
         log.warning("%s", note)
-        await runtime.audit.record("system", "admin", "system", "api_keys", detail=note)
-    role: Role | None = ring.get(key)
-    if role is None:
-        runtime.reject(interface)  # type: ignore[arg-type]
+        out.rows.append(dict(actor="system", role="admin", interface="system", action="api_keys", detail=note))
+    out.role = ring.get(key)
+    if out.role is None:
         lock = throttle.failure(client)
         why = f"unknown API key from {client}" + (f"; locked out for {lock:g} s" if lock else "")
-        await runtime.audit.record(client, "none", interface, "login_failed", detail=why)
-        raise KeyRefusedError(401, "unknown API key")
-    return role
+        out.rows.append(dict(actor=client, role="none", interface=interface, action="login_failed", detail=why))
+        out.refusal = KeyRefusedError(401, "unknown API key")
+    return out
+
+
+async def authenticate(state: object, key: str, client: str, interface: str) -> Role:
+    """The role of `key` presented by `client`, or KeyRefusedError; failures are counted, audited and throttled."""
+    runtime: Runtime = state.runtime  # type: ignore[attr-defined]
+    check = check_key(state, key, client, interface)
+    if check.refusal is not None:
+        runtime.reject(interface)  # type: ignore[arg-type]
+    for row in check.rows:
+        await runtime.audit.record(**row)
+    if check.refusal is not None:
+        raise check.refusal
+    assert check.role is not None
+    return check.role
 
 
 async def _actor(request: Request, creds: HTTPAuthorizationCredentials | None) -> Actor:

@@ -146,11 +146,16 @@ class SwitchSample(BaseModel):
 
 
 class HaltSample(BaseModel):
-    version: int = Field(description="the state record's version the stop produced (as in its response)")
+    version: int | None = Field(
+        description="the state record's version the stop produced (as in its REST or OPC UA response); "
+        "null for a stop-port halt the event loop has not recorded yet"
+    )
     command: str
     received: float = Field(description="when the service took the request, CLOCK_MONOTONIC s")
     applied: float = Field(description="start of the core's first tick that ran it, CLOCK_MONOTONIC s")
     latency_s: float
+    halt: int = Field(0, description="the service's count of stops and e-stops; the stop port answers with it")
+    interface: str = Field("rest", description="rest, ui, opcua or stop (the stop port)")
 
 
 class LoopSamples(BaseModel):
