@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import logging
 import time
@@ -29,6 +30,7 @@ from service.metrics import Metrics
 from service.opcua_server import OpcUaServer
 from service.runtime import SYSTEM, Runtime
 from service.settings import Settings
+from service.stop_port import StopPort
 from service.throttle import FailureThrottle
 from service.upload import clean_staging
 from sim_client.cell import Cell
@@ -96,6 +98,16 @@ def load_planned(store: PolicyStore, plan: persist.Restore, fallback: Path) -> L
     return store.load(fallback)
 
 
+def _start_stop_port(settings: Settings, app: FastAPI) -> StopPort | None:
+    """The stop port's listener (service/stop_port.py), once the core runs; None when APO_STOP_PORT is 0."""
+    if not settings.stop_port:
+        return None
+    stop = StopPort(settings, app.state, asyncio.get_running_loop())
+    stop.start()
+    app.state.stop_port = stop
+    return stop
+
+
 def create_app(settings: Settings, store: PolicyStore | None = None, restore: persist.Restore | None = None) -> FastAPI:
     """The service app; everything stateful starts in its lifespan, on the server's event loop.
 
@@ -144,9 +156,12 @@ def create_app(settings: Settings, store: PolicyStore | None = None, restore: pe
         # which would count as missed deadlines if the control loop already ran.
         await opcua.start()
         await runtime.start()
+        stop_port = _start_stop_port(settings, app)
         try:
             yield
         finally:
+            if stop_port is not None:  # first: no stop-port thread writes to the core once it quits
+                await asyncio.to_thread(stop_port.close)
             # SIGTERM lands here via uvicorn: brake the arm, close OPC UA sessions, flush the audit log.
             await runtime.shutdown()
             await opcua.stop()

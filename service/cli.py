@@ -19,6 +19,13 @@ def serve(
     archive: Annotated[Path | None, typer.Option(help="archive directory (default: the embedded one)")] = None,
     http_port: Annotated[int | None, typer.Option(help="REST port (default 8000; APO_HTTP_PORT)")] = None,
     opcua_port: Annotated[int | None, typer.Option(help="OPC UA port (default 4840; APO_OPCUA_PORT)")] = None,
+    stop_port: Annotated[
+        int | None,
+        typer.Option(
+            help="stop port: POST /estop and /stop only, off the REST event loop (e.g. 8002; default 0: off; "
+            "APO_STOP_PORT)"
+        ),
+    ] = None,
     data_dir: Annotated[Path | None, typer.Option(help="certificates, audit log (./data; APO_DATA_DIR)")] = None,
     env_file: Annotated[
         Path | None, typer.Option(help="APO_* settings file, e.g. a copy of deploy/apo-morl.env.example")
@@ -51,7 +58,16 @@ def serve(
 
     try:
         server = _prepare(
-            archive, http_port, opcua_port, data_dir, env_file, dev, tls_certfile, tls_keyfile, discard_state
+            archive,
+            http_port,
+            opcua_port,
+            data_dir,
+            env_file,
+            dev,
+            tls_certfile,
+            tls_keyfile,
+            discard_state,
+            stop_port=stop_port,
         )
     except StartupError as exc:
         if debug:
@@ -82,6 +98,7 @@ def _prepare(
     tls_certfile: Path | None = None,
     tls_keyfile: Path | None = None,
     discard_state: bool = False,
+    stop_port: int | None = None,
 ) -> uvicorn.Server:
     """Settings, secrets, data directory, ports and archive, cheapest first; a uvicorn server ready to run.
 
@@ -97,6 +114,7 @@ def _prepare(
         "archive": archive,
         "http_port": http_port,
         "opcua_port": opcua_port,
+        "stop_port": stop_port,
         "data_dir": data_dir,
         "tls_certfile": tls_certfile,
         "tls_keyfile": tls_keyfile,

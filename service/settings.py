@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, Field, field_validator
+from pydantic import BaseModel, Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from service import credentials
@@ -46,6 +46,10 @@ class Settings(BaseSettings):
     """development mode: default keys, the None OPC UA endpoint and anonymous reads."""
     http_host: str = "0.0.0.0"  # an edge service listens on the cell network
     http_port: int = Field(8000, ge=0, le=65535)
+    stop_port: int = Field(0, ge=0, le=65535)
+    """the stop port: `POST /estop` and `POST /stop` only, operator key, on HTTP_HOST, served by threads of
+    its own so a busy REST/OPC UA event loop cannot delay a stop (docs/service.md#stop-port); 0: off.
+    The container and the deployment files set 8002."""
     opcua_host: str = "0.0.0.0"
     opcua_port: int = Field(4840, ge=0, le=65535)
     opcua_hostname: str | None = None
@@ -118,6 +122,12 @@ class Settings(BaseSettings):
     api_keys_file: Path | None = None
     """further API keys, one `ROLE KEY` line each (KEY plain or sha256:...); reread when it
     changes, so a key rotates without a restart."""
+
+    @model_validator(mode="after")
+    def _stop_port_apart(self) -> Settings:
+        if self.stop_port and self.stop_port in (self.http_port, self.opcua_port):
+            raise ValueError(f"stop_port {self.stop_port} is also the REST or OPC UA port: give it a port of its own")
+        return self
 
     @property
     def tls(self) -> bool:

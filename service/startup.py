@@ -35,6 +35,7 @@ EXIT_STARTUP = 3
 FLAGS = {
     "archive": "--archive",
     "http_port": "--http-port",
+    "stop_port": "--stop-port",
     "opcua_port": "--opcua-port",
     "data_dir": "--data-dir",
     "tls_certfile": "--tls-certfile",
@@ -184,6 +185,8 @@ def check_port(host: str, port: int, what: str, flag: str) -> None:
 def check_ports(settings: Settings) -> None:
     check_port(settings.http_host, settings.http_port, "HTTP", "--http-port (APO_HTTP_PORT)")
     check_port(settings.opcua_host, settings.opcua_port, "OPC UA", "--opcua-port (APO_OPCUA_PORT)")
+    if settings.stop_port:  # 0: no stop port (not "any free port")
+        check_port(settings.http_host, settings.stop_port, "stop", "--stop-port (APO_STOP_PORT)")
 
 
 def archive_error(path: Path, exc: Exception, given: Mapping[str, Any]) -> StartupError:
