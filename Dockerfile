@@ -107,6 +107,7 @@ ENV PATH=/opt/venv/bin:${PATH} \
     PYOPENGL_PLATFORM=egl \
     APO_HTTP_HOST=0.0.0.0 \
     APO_HTTP_PORT=8000 \
+    APO_STOP_PORT=8002 \
     APO_OPCUA_HOST=0.0.0.0 \
     APO_OPCUA_PORT=4840 \
     APO_DATA_DIR=/var/lib/apo-morl \
@@ -127,7 +128,8 @@ USER 10001:10001
 WORKDIR /var/lib/apo-morl
 # Server certificate, audit DB, uploaded archives: keep them across container upgrades.
 VOLUME ["/var/lib/apo-morl"]
-EXPOSE 8000 4840
+# REST, OPC UA, the stop port (POST /estop and /stop only; docs/service.md#stop-port).
+EXPOSE 8000 4840 8002
 
 HEALTHCHECK --interval=15s --timeout=5s --start-period=60s --retries=3 \
   CMD ["python", "-c", "import os, urllib.request as u; e = os.environ.get; h = e('APO_HTTP_HOST', ''); h = '127.0.0.1' if h in ('', '0.0.0.0', '::') else h; u.urlopen('http://%s:%s/readyz' % (h, e('APO_HTTP_PORT', '8000')), timeout=4)"]

@@ -8,7 +8,7 @@
 # BASE_IMAGE from .env or the shell (offline: a local base, docs/deploy.md) and trusts the
 # CA certificates in deploy/ca/ (a TLS-inspecting proxy).
 #
-# REST http://BOX:8000, OPC UA opc.tcp://BOX:4840/apo-morl/, Grafana http://BOX:3000,
+# REST http://BOX:8000, OPC UA opc.tcp://BOX:4840/apo-morl/, stop port http://BOX:8002 (e-stops only), Grafana http://BOX:3000,
 # Prometheus http://BOX:9090. See docs/deploy.md.
 
 services:
@@ -26,8 +26,10 @@ services:
     ports:
       - "8000:8000"
       - "4840:4840"
+      - "8002:8002"  # the stop port: POST /estop and /stop only, off the REST event loop
     environment:
       APO_HTTP_PORT: "8000"
+      APO_STOP_PORT: "8002"
       APO_OPCUA_PORT: "4840"
       APO_DATA_DIR: /var/lib/apo-morl
       APO_LOG_LEVEL: ${APO_LOG_LEVEL:-INFO}

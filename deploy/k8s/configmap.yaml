@@ -10,6 +10,7 @@ metadata:
 data:
   APO_HTTP_HOST: "0.0.0.0"
   APO_HTTP_PORT: "8000"
+  APO_STOP_PORT: "8002"  # POST /estop and /stop only, on threads of their own (docs/service.md#stop-port)
   APO_OPCUA_HOST: "0.0.0.0"
   APO_OPCUA_PORT: "4840"
   APO_DATA_DIR: /var/lib/apo-morl

@@ -58,6 +58,9 @@ spec:
             - name: opcua
               containerPort: 4840
               protocol: TCP
+            - name: stop
+              containerPort: 8002
+              protocol: TCP
           envFrom:
             - configMapRef:
                 name: apo-morl-cell-01

@@ -1,4 +1,4 @@
-# REST (8000) and OPC UA (4840) of the cell. NodePort so the MES/SCADA on the plant
+# REST (8000), OPC UA (4840) and the stop port (8002: e-stops only) of the cell. NodePort so the MES/SCADA on the plant
 # network reaches the edge node directly; use ClusterIP behind an ingress instead if
 # you have one (OPC UA is plain TCP: it needs a TCP route, not an HTTP ingress).
 apiVersion: v1
@@ -25,4 +25,9 @@ spec:
       port: 4840
       targetPort: opcua
       nodePort: 30484
+      protocol: TCP
+    - name: stop
+      port: 8002
+      targetPort: stop
+      nodePort: 30802
       protocol: TCP

@@ -59,6 +59,7 @@ SERIES: Final = (
 
 HTTP_PORT: Final = 8000
 OPCUA_PORT: Final = 4840
+STOP_PORT: Final = 8002
 DATA_DIR: Final = "/var/lib/apo-morl"
 
 _SERIES_RE = re.compile(r"\b(apo_[a-z0-9_]+|up(?=\s*[{\[=<>!)]))")

@@ -9,7 +9,7 @@ from typing import Any
 
 import pytest
 
-from tests.deploy.contract import DATA_DIR, DEPLOY, HTTP_PORT, OPCUA_PORT, REPO
+from tests.deploy.contract import DATA_DIR, DEPLOY, HTTP_PORT, OPCUA_PORT, REPO, STOP_PORT
 
 yaml = pytest.importorskip("yaml")
 
@@ -41,6 +41,7 @@ def test_service_build_ports_and_data_volume(compose: dict[str, Any]) -> None:
     context = (DEPLOY / svc["build"]["context"]).resolve()
     assert context == REPO and (context / svc["build"]["dockerfile"]).is_file()
     assert f"{HTTP_PORT}:{HTTP_PORT}" in svc["ports"] and f"{OPCUA_PORT}:{OPCUA_PORT}" in svc["ports"]
+    assert f"{STOP_PORT}:{STOP_PORT}" in svc["ports"] and svc["environment"]["APO_STOP_PORT"] == str(STOP_PORT)
     named = [v.split(":") for v in svc["volumes"] if not v.startswith(".")]
     assert [vol for vol, path in named if path == DATA_DIR] == ["apo-data"]
     assert "apo-data" in compose["volumes"]

@@ -236,6 +236,7 @@ def serving(
         "APO_HTTP_PORT": str(http_port),
         "APO_OPCUA_HOST": "127.0.0.1",
         "APO_OPCUA_PORT": str(opcua_port),
+        "APO_STOP_PORT": str(_free_port()),  # the image's 8002 would clash between containers on the host network
         **{f"APO_API_KEY_{role.upper()}": key for role, key in KEYS.items()},
         **(env or {}),
     }

@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import re
 
-from tests.deploy.contract import DATA_DIR, HTTP_PORT, OPCUA_PORT, REPO
+from tests.deploy.contract import DATA_DIR, HTTP_PORT, OPCUA_PORT, REPO, STOP_PORT
 
 DOCKERFILE = (REPO / "Dockerfile").read_text()
 # Instructions with their continuation lines joined.
@@ -75,13 +75,14 @@ def test_runtime_stage() -> None:
     (user,) = [i for i in runtime if i.startswith("USER ")]
     assert user.split()[1].split(":")[0] not in ("0", "root")
     assert f'VOLUME ["{DATA_DIR}"]' in runtime
-    assert f"EXPOSE {HTTP_PORT} {OPCUA_PORT}" in runtime
+    assert f"EXPOSE {HTTP_PORT} {OPCUA_PORT} {STOP_PORT}" in runtime
     (health,) = [i for i in runtime if i.startswith("HEALTHCHECK ")]
     assert "/readyz" in health
     (entry,) = [i for i in runtime if i.startswith("ENTRYPOINT ")]
     assert json.loads(entry.removeprefix("ENTRYPOINT ")) == ["apo-morl", "serve"]
     env = " ".join(i for i in runtime if i.startswith("ENV "))
     assert f"APO_DATA_DIR={DATA_DIR}" in env and "MUJOCO_GL=egl" in env
+    assert f"APO_STOP_PORT={STOP_PORT}" in env
 
 
 def test_dockerignore_keeps_the_context_small() -> None:

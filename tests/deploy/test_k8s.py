@@ -8,7 +8,7 @@ from typing import Any
 
 import pytest
 
-from tests.deploy.contract import DATA_DIR, DEPLOY, HTTP_PORT, OPCUA_PORT
+from tests.deploy.contract import DATA_DIR, DEPLOY, HTTP_PORT, OPCUA_PORT, STOP_PORT
 
 yaml = pytest.importorskip("yaml")
 
@@ -88,7 +88,7 @@ def test_deployment_probes_ports_resources_and_security() -> None:
     pod = _one("Deployment")["spec"]["template"]["spec"]
     (c,) = pod["containers"]
     ports = {p["name"]: p["containerPort"] for p in c["ports"]}
-    assert ports == {"http": HTTP_PORT, "opcua": OPCUA_PORT}
+    assert ports == {"http": HTTP_PORT, "opcua": OPCUA_PORT, "stop": STOP_PORT}
     assert c["livenessProbe"]["httpGet"]["path"] == "/healthz"
     assert c["readinessProbe"]["httpGet"]["path"] == "/readyz"
     for probe in ("livenessProbe", "readinessProbe", "startupProbe"):
@@ -123,6 +123,7 @@ def test_configmap_has_no_secrets_and_secret_has_marked_placeholders() -> None:
     assert all(k.startswith("APO_") for k in config)
     assert config["APO_DATA_DIR"] == DATA_DIR
     assert config["APO_HTTP_PORT"] == str(HTTP_PORT) and config["APO_OPCUA_PORT"] == str(OPCUA_PORT)
+    assert config["APO_STOP_PORT"] == str(STOP_PORT)
     assert not {k for k in config if "KEY" in k or "USERS" in k or "PASSWORD" in k}
     secret = _one("Secret")["stringData"]
     assert set(secret) == {"APO_API_KEY_VIEWER", "APO_API_KEY_OPERATOR", "APO_API_KEY_ADMIN", "APO_OPCUA_USERS"}
@@ -137,7 +138,7 @@ def test_service_exposes_http_and_opcua_to_the_pod() -> None:
     svc, dep = _one("Service"), _one("Deployment")
     assert svc["spec"]["selector"].items() <= dep["spec"]["template"]["metadata"]["labels"].items()
     ports = {p["name"]: (p["port"], p["targetPort"]) for p in svc["spec"]["ports"]}
-    assert ports == {"http": (HTTP_PORT, "http"), "opcua": (OPCUA_PORT, "opcua")}
+    assert ports == {"http": (HTTP_PORT, "http"), "opcua": (OPCUA_PORT, "opcua"), "stop": (STOP_PORT, "stop")}
 
 
 def test_pvc_is_single_node_storage() -> None:
