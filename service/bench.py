@@ -241,7 +241,8 @@ def inference_bench(archive: Path, calls: int) -> dict[str, Any]:
 
 # --- a local service -----------------------------------------------------------------
 @contextlib.asynccontextmanager
-async def local_service(archive: Path | None) -> AsyncIterator[tuple[str, str, int]]:
+async def local_service(archive: Path | None, stop_port: int = 0) -> AsyncIterator[tuple[str, str, int]]:
+    """A `--dev` service on loopback: (REST URL, OPC UA endpoint, pid); with a stop port if `stop_port`."""
     http_port, opcua_port = free_port(), free_port()
     with tempfile.TemporaryDirectory(prefix="apo-bench-") as tmp:
         cmd = [
@@ -259,6 +260,8 @@ async def local_service(archive: Path | None) -> AsyncIterator[tuple[str, str, i
         ]
         if archive is not None:
             cmd += ["--archive", str(archive)]
+        if stop_port:
+            cmd += ["--stop-port", str(stop_port)]
         env = {
             **{k: v for k, v in os.environ.items() if not k.startswith("APO_")},
             "APO_HTTP_HOST": "127.0.0.1",

@@ -8,10 +8,13 @@ Starts the service (`--dev`, on loopback) and runs, one after the other:
 3. `opcua_killed`: 20 processes that subscribe and are then SIGKILLed, leaving their sessions;
 4. `bodies`: unauthenticated 50 MB JSON bodies and oversized archive uploads, back to back.
 
-During every phase an e-stop prober sends an e-stop, waits for the control core to run it,
-and resets and restarts the cell, over and over. Its latency is from the moment the client
-sent the request to the start of the first core tick that ran it (both CLOCK_MONOTONIC on
-this machine). The loop's own figures (lateness, compute, in-loop inference, missed
+During every phase an e-stop prober sends an e-stop on the stop port (service/stop_port.py),
+lets the control core run it, and resets and restarts the cell over REST, over and over;
+every fourth time it sends the e-stop over REST instead (`POST /api/v1/control/estop`), so
+both figures show. Its latency is from the moment the client sent the request to the start
+of the first core tick that ran it (both CLOCK_MONOTONIC on this machine), matched after
+the phase from the service's halt samples (by halt count, or by version for REST). The
+loop's own figures (lateness, compute, in-loop inference, missed
 deadlines) come raw from the service (`/api/v1/loop/samples`), and the resident memory of
 every service process (the interface and the control core) from /proc.
 """
@@ -36,12 +39,14 @@ from typing import Any
 import httpx
 import numpy as np
 
-from service.bench import NS_URI, local_service, machine, summarise
+from service.bench import NS_URI, free_port, local_service, machine, summarise
 
 OPERATOR = {"Authorization": "Bearer dev-operator"}
 VIEWER = {"Authorization": "Bearer dev-viewer"}
 ADMIN = {"Authorization": "Bearer dev-admin"}
 WEIGHTS = ([3, 1, 1, 2, 1, 2], [1, 1, 3, 1, 2, 1])
+REST_EVERY = 4  # every fourth probe e-stop goes over REST
+APPLIED_WAIT = 0.25  # s between an e-stop's answer and the reset: it runs at the next tick (50 ms)
 
 
 @dataclass
@@ -51,8 +56,10 @@ class Phase:
     requests: int = 0
     errors: int = 0
     statuses: dict[str, int] = field(default_factory=dict)
-    estop_s: list[float] = field(default_factory=list)
-    estop_core_s: list[float] = field(default_factory=list)  # from the service taking the request
+    estop_s: list[float] = field(default_factory=list)  # stop port, from the client's send
+    estop_core_s: list[float] = field(default_factory=list)  # stop port, from the service taking the request
+    estop_rest_s: list[float] = field(default_factory=list)  # REST route, from the client's send
+    estop_rest_core_s: list[float] = field(default_factory=list)
     start_tick: int = 0
     end_tick: int = 0
     notes: list[str] = field(default_factory=list)
@@ -89,48 +96,60 @@ async def _status(c: httpx.AsyncClient, url: str) -> dict[str, Any]:
     return dict(r.json())
 
 
-def _probe(url: str, seconds: float, out: Any) -> None:
-    """E-stop, wait until the core ran it, reset, start; again for `seconds`. In a process of its
-    own, so that the load's own client tasks do not delay the probe's requests."""
-    sent_to_applied: list[float] = []
-    received_to_applied: list[float] = []
+def _probe(url: str, stop_url: str, seconds: float, out: Any) -> None:
+    """E-stop, reset, start; again for `seconds`. In a process of its own, so that the load's own
+    client tasks do not delay the probe's requests. The halt samples are fetched once at the end
+    (waiting for each over REST would take most of the phase under REST load)."""
+    sent: list[tuple[str, int, float]] = []  # (route, halt count or version, sent)
     notes: list[str] = []
     rnd = random.Random(0)
     until = time.monotonic() + seconds
     with httpx.Client(timeout=30) as c:
+        k = 0
         while time.monotonic() < until - 1.0:
-            sent = time.monotonic()
-            r = c.post(f"{url}/api/v1/control/estop", headers=OPERATOR)
-            version = r.json().get("version") if r.status_code == 200 else None
-            if version is None:
-                notes.append(f"e-stop answered {r.status_code}: {r.text[:200]}")
-            hit = None
-            for _ in range(200 if version is not None else 0):
-                samples = c.get(f"{url}/api/v1/loop/samples", headers=VIEWER, params={"since_tick": 1 << 40}).json()
-                hit = next((h for h in samples.get("halts", []) if h["version"] == version), None)
-                if hit is not None:
-                    break
-                time.sleep(0.05)
-            if hit is None:
-                notes.append(f"e-stop version {version} not seen applied within 10 s")
+            rest = k % REST_EVERY == REST_EVERY - 1
+            k += 1
+            t = time.monotonic()
+            if rest:
+                r = c.post(f"{url}/api/v1/control/estop", headers=OPERATOR)
+                ident = r.json().get("version") if r.status_code == 200 else None
             else:
-                sent_to_applied.append(hit["applied"] - sent)
-                received_to_applied.append(hit["latency_s"])
+                r = c.post(f"{stop_url}/estop", headers=OPERATOR)
+                ident = r.json().get("halt") if r.status_code == 200 else None
+            if ident is None:
+                notes.append(f"{'REST' if rest else 'stop port'} e-stop answered {r.status_code}: {r.text[:200]}")
+            else:
+                sent.append(("rest" if rest else "stop", int(ident), t))
+            time.sleep(APPLIED_WAIT)
             c.post(f"{url}/api/v1/control/reset", headers=OPERATOR)
             c.post(f"{url}/api/v1/control/start", headers=OPERATOR)
-            time.sleep(0.3 + rnd.random() * 0.4)
-    out.put((sent_to_applied, received_to_applied, notes))
+            time.sleep(0.1 + rnd.random() * 0.3)
+        time.sleep(0.5)
+        halts = c.get(f"{url}/api/v1/loop/samples", headers=VIEWER, params={"since_tick": 1 << 40}).json()["halts"]
+    by_halt = {h["halt"]: h for h in halts if h.get("interface") == "stop"}
+    by_version = {h["version"]: h for h in halts if h.get("interface") != "stop"}
+    result: dict[str, list[float]] = {"stop": [], "stop_core": [], "rest": [], "rest_core": []}
+    for route, ident, t in sent:
+        hit = (by_halt if route == "stop" else by_version).get(ident)
+        if hit is None:
+            notes.append(f"{route} e-stop {ident} not seen applied")
+            continue
+        result[route].append(hit["applied"] - t)
+        result[f"{route}_core"].append(hit["latency_s"])
+    out.put((result, notes))
 
 
-async def estop_prober(url: str, until: float, phase: Phase) -> None:
+async def estop_prober(url: str, stop_url: str, until: float, phase: Phase) -> None:
     ctx = mp.get_context("spawn")
     q = ctx.Queue()
-    proc = ctx.Process(target=_probe, args=(url, until - asyncio.get_running_loop().time(), q))
+    proc = ctx.Process(target=_probe, args=(url, stop_url, until - asyncio.get_running_loop().time(), q))
     proc.start()
-    sent, received, notes = await asyncio.to_thread(q.get)
+    result, notes = await asyncio.to_thread(q.get)
     await asyncio.to_thread(proc.join)
-    phase.estop_s += sent
-    phase.estop_core_s += received
+    phase.estop_s += result["stop"]
+    phase.estop_core_s += result["stop_core"]
+    phase.estop_rest_s += result["rest"]
+    phase.estop_rest_core_s += result["rest_core"]
     phase.notes += notes
 
 
@@ -267,7 +286,9 @@ async def run(seconds: float, archive: Path | None) -> dict[str, Any]:
         (Phase("opcua_killed", max(seconds, 25.0)), lambda u, e, t, p: opcua_killed(e, t, p)),
         (Phase("bodies", seconds), lambda u, e, t, p: big_bodies(u, t, p)),
     ]
-    async with local_service(archive) as (url, endpoint, pid), httpx.AsyncClient(timeout=30) as c:
+    stop_port = free_port()
+    stop_url = f"http://127.0.0.1:{stop_port}"
+    async with local_service(archive, stop_port) as (url, endpoint, pid), httpx.AsyncClient(timeout=30) as c:
         await c.post(f"{url}/api/v1/control/start", headers=OPERATOR)
         await asyncio.sleep(5.0)  # settle
         first = (await _status(c, url))["tick"]
@@ -277,7 +298,7 @@ async def run(seconds: float, archive: Path | None) -> dict[str, Any]:
             phase.start_tick = (await _status(c, url))["tick"]
             until = loop.time() + phase.seconds
             t0 = time.monotonic()
-            await asyncio.gather(load(url, endpoint, until, phase), estop_prober(url, until, phase))
+            await asyncio.gather(load(url, endpoint, until, phase), estop_prober(url, stop_url, until, phase))
             phase.notes.append(f"ran {time.monotonic() - t0:.1f} s")
             phase.end_tick = (await _status(c, url))["tick"]
             rss.append(rss_mb(pid))
@@ -331,6 +352,9 @@ def report(
                 "estop_ms": summarise(np.asarray(ph.estop_s)),
                 "estop_from_received_ms": summarise(np.asarray(ph.estop_core_s)),
                 "estops": len(ph.estop_s),
+                "estop_rest_ms": summarise(np.asarray(ph.estop_rest_s)),
+                "estop_rest_from_received_ms": summarise(np.asarray(ph.estop_rest_core_s)),
+                "estops_rest": len(ph.estop_rest_s),
                 "notes": ph.notes,
             }
         )
@@ -344,17 +368,19 @@ def format_table(r: dict[str, Any]) -> str:
         f"ticks {r['counts'].get('ticks')}, missed deadlines {r['counts'].get('missed')}, "
         f"late (> 1 ms) {r['counts'].get('late')}, dropped reports {r['counts'].get('dropped_reports')}",
         "",
-        "| phase | requests | lateness p99 ms | max ms | in-loop inference p99 ms | e-stops "
-        "| e-stop p50 / p99 / max ms, from sent | p99 from received |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| phase | requests | lateness p99 ms | max ms | in-loop inference p99 ms | stop-port e-stops "
+        "| e-stop p50 / p99 / max ms, from sent | p99 from received "
+        "| REST e-stops | REST p50 / p99 / max ms, from sent |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for p in r["phases"]:
-        e, lat, inf = p["estop_ms"], p["lateness_ms"], p["inference_ms"]
+        e, lat, inf, rst = p["estop_ms"], p["lateness_ms"], p["inference_ms"], p["estop_rest_ms"]
         lines.append(
             f"| {p['name']} | {p['requests']} | {lat.get('p99', 0):.3f} | {lat.get('max', 0):.3f} | "
             f"{inf.get('p99', 0):.3f} | {p['estops']} | "
             f"{e.get('p50', 0):.1f} / {e.get('p99', 0):.1f} / {e.get('max', 0):.1f} | "
-            f"{p['estop_from_received_ms'].get('p99', 0):.1f} |"
+            f"{p['estop_from_received_ms'].get('p99', 0):.1f} | {p['estops_rest']} | "
+            f"{rst.get('p50', 0):.1f} / {rst.get('p99', 0):.1f} / {rst.get('max', 0):.1f} |"
         )
     lines.append("")
     lines.append("RSS of all service processes, MB: " + ", ".join(f"{x['after']} {x['total']}" for x in r["rss_mb"]))
