@@ -27,7 +27,7 @@ $(VENV)/.full: pyproject.toml $(CONSTRAINTS) | $(BIN)/python
 	touch $@ $(VENV)/.runtime
 
 run: $(VENV)/.runtime
-	$(BIN)/apo-morl serve --dev
+	$(BIN)/apo-morl serve --dev --stop-port 8002
 
 test: $(VENV)/.full lint typecheck pytest
 
