@@ -708,6 +708,10 @@ class Runtime:
         """Apply an audited record and its selection; no await, so nothing interleaves."""
         current = self.pending.selection if self.pending is not None else self.selection
         changed = selection.entry is not current.entry or selection.archive is not current.archive
+        if self.record.version >= state.version:
+            # A stop or e-stop (which takes no lock) landed while this change was audited: the
+            # record was built before it, so keep the run state it set and come after its version.
+            state = replace(state, run=self.record.run, version=self.record.version + 1)
         self.record = state
         if changed:
             self._tokens += 1

@@ -275,6 +275,41 @@ async def test_a_start_recorded_while_an_estop_arrives_is_not_applied(app: InPro
     assert app.runtime.state == "estop"
 
 
+async def test_an_estop_during_a_priority_change_s_audit_stays_latched(app: InProcess) -> None:
+    """The change built its record before its audit await; applying it must not put back the old run state."""
+    async with app.client("operator") as c:
+        for step in ("reset", "start"):
+            assert (await c.post(f"/api/v1/control/{step}")).status_code == 200
+    original = app.disk.execute
+    loop, started, first = asyncio.get_running_loop(), asyncio.Event(), [True]
+
+    def slow(sql: str, *args: Any) -> sqlite3.Cursor:
+        if sql.startswith("INSERT") and first[0]:  # the PUT's record, on the audit thread
+            first[0] = False
+            loop.call_soon_threadsafe(started.set)
+            time.sleep(0.5)
+        return original(sql, *args)
+
+    app.disk.execute = slow  # type: ignore[method-assign]
+    try:
+        async with app.client("operator") as c, app.client("operator") as e:
+            put = asyncio.create_task(c.put("/api/v1/priorities", json={"weights": [5, 1, 1, 1, 1, 1]}))
+            await asyncio.wait_for(started.wait(), 10)
+            estop = await e.post("/api/v1/control/estop")
+            r = await put
+    finally:
+        app.disk.execute = original  # type: ignore[method-assign]
+    assert estop.json()["state"] == "estop"
+    assert r.status_code == 200, r.text
+    assert r.json()["version"] > estop.json()["version"]  # the change is the newer record
+    assert app.runtime.state == "estop" and app.runtime.record.run == "estop"
+    async with app.client("viewer") as c:
+        st = (await c.get("/api/v1/status")).json()
+        pri = (await c.get("/api/v1/priorities")).json()
+    assert st["state"] == "estop"
+    assert pri["version"] == r.json()["version"] and pri["weights"]["throughput"] == pytest.approx(0.5)
+
+
 async def test_opcua_writes_and_methods_get_a_bad_status_and_change_nothing(app: InProcess) -> None:
     async with app.client("operator") as c:
         for step in ("reset", "start"):
