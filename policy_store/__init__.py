@@ -4,7 +4,14 @@ An archive is a directory with `manifest.json` and the ONNX files it lists.
 `PolicyStore` loads one beside the serving archive, validates all of it, and
 swaps it in atomically; `select()` picks the entry for the current preference
 weights. No torch, and no dependency on the rest of the repository.
+
+ONNX Runtime is imported only by what builds sessions (`load_archive`,
+`LoadedEntry`, a `PolicyStore` with sessions): importing the package, reading an
+archive without sessions (`read_archive`, `ManifestStore`) and selecting from it
+do not import it.
 """
+
+from typing import TYPE_CHECKING, Any
 
 from policy_store.archive import LoadedArchive
 from policy_store.context import (
@@ -34,7 +41,7 @@ from policy_store.errors import (
     UnknownEntryError,
     UnsupportedSchemaError,
 )
-from policy_store.loader import load_archive
+from policy_store.index import ArchiveEntry, ArchiveIndex, read_archive
 from policy_store.manifest import (
     SCHEMA_VERSION,
     ActionLayoutSpec,
@@ -49,8 +56,26 @@ from policy_store.manifest import (
 )
 from policy_store.policy import Policy
 from policy_store.selection import Mode, Selector
-from policy_store.session import LoadedEntry
-from policy_store.store import ArchiveRecord, PolicyStore, Selection
+from policy_store.store import ArchiveRecord, ManifestStore, PolicyStore, Selection
+
+if TYPE_CHECKING:
+    from policy_store.loader import load_archive
+    from policy_store.session import LoadedEntry
+
+#: Names whose modules import ONNX Runtime: imported on first use (PEP 562).
+_LAZY = {"load_archive": "policy_store.loader", "LoadedEntry": "policy_store.session"}
+
+
+def __getattr__(name: str) -> Any:
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f"module 'policy_store' has no attribute {name!r}")
+    import importlib
+
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value
+    return value
+
 
 __all__ = [
     "DEFAULT_RULES",
@@ -58,7 +83,9 @@ __all__ = [
     "SCHEMA_VERSION",
     "ActionLayoutSpec",
     "AppliedRule",
+    "ArchiveEntry",
     "ArchiveError",
+    "ArchiveIndex",
     "ArchiveRecord",
     "ChecksumMismatchError",
     "ConfigMismatchError",
@@ -75,6 +102,7 @@ __all__ = [
     "LoadedEntry",
     "Manifest",
     "ManifestError",
+    "ManifestStore",
     "MissingFileError",
     "Mode",
     "NoActiveArchiveError",
@@ -92,6 +120,7 @@ __all__ = [
     "context_weights",
     "explain",
     "load_archive",
+    "read_archive",
     "read_manifest",
     "sha256_file",
     "write_manifest",

@@ -21,6 +21,7 @@ import numpy as np
 import onnx
 from numpy.typing import NDArray
 
+from policy_store.archive import LoadedArchive
 from policy_store.loader import load_archive, reference_observation
 from policy_store.manifest import Layouts, read_manifest
 from policy_store.selection import Mode
@@ -186,12 +187,13 @@ def run_bench(
         rss0 = rss_bytes()
         store = PolicyStore(layouts)
         active = store.load(path)
+        assert isinstance(active, LoadedArchive)  # a store with sessions loads them
         gc.collect()
         rss_mb = (rss_bytes() - rss0) / 2**20
 
         select = {m: bench_select(store, m, select_calls, seed) for m in ("nearest", "utility")}
         obs = _observations(layouts, 1000, seed)
-        entry = store.select(np.full(6, 1 / 6)).entry
+        entry = active.entry(store.select(np.full(6, 1 / 6)).id)
         inference = bench_inference(entry.act, obs, infer_calls)
         switching = bench_switching(active.entries, obs, max(infer_calls // 4, 1))
 

@@ -17,6 +17,7 @@ import numpy as np
 import onnxruntime as ort
 from numpy.typing import NDArray
 
+from policy_store.index import ArchiveEntry
 from policy_store.manifest import Entry
 
 PROVIDERS = ["CPUExecutionProvider"]
@@ -62,7 +63,7 @@ def create_session(model: str | Path | bytes, *, enable_cpu_mem_arena: bool = Fa
     )
 
 
-class LoadedEntry:
+class LoadedEntry(ArchiveEntry):
     """One archive entry with its (possibly shared) session, ready to act.
 
     `act` writes the entry's own conditioning weights into the observation's
@@ -81,10 +82,7 @@ class LoadedEntry:
         "_run",
         "_w_index",
         "_w_values",
-        "entry",
-        "file",
         "session",
-        "weights",
     )
 
     def __init__(
@@ -94,12 +92,9 @@ class LoadedEntry:
         n_obs: int,
         weight_index: slice | NDArray[np.intp] | None,
     ) -> None:
-        self.entry = entry
-        self.file = entry.file
+        super().__init__(entry)
         self.session = session
-        w = np.asarray(entry.weights, dtype=np.float64)
-        w.setflags(write=False)
-        self.weights: NDArray[np.float64] = w
+        w = self.weights
         self._n_obs = n_obs
         self._w_index = weight_index
         self._w_values = w.astype(np.float32)
@@ -108,10 +103,6 @@ class LoadedEntry:
         self._out_names = [session.get_outputs()[0].name]
         self._run = session.run
         self._lock = threading.Lock()
-
-    @property
-    def id(self) -> str:
-        return self.entry.id
 
     @property
     def n_obs(self) -> int:

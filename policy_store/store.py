@@ -7,6 +7,13 @@ with one attribute assignment, which is atomic in CPython. A reader therefore
 sees the old archive or the new one, never a mix; writers serialise on a lock
 so two swaps cannot lose each other's history. Validation of a new archive runs
 outside the lock, beside the serving one.
+
+Selection needs only the manifest (the entries' weights and objective means).
+`PolicyStore(..., sessions=False)` (or `ManifestStore`) keeps archives read by
+`read_archive`: every check but the ONNX ones, no ONNX Runtime in the process,
+entries that select and pin but cannot act. The edge service's interface process
+uses one; its control core loads the same archive with sessions (and so runs the
+ONNX checks) before the interface makes it active.
 """
 
 from __future__ import annotations
@@ -22,11 +29,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from policy_store.archive import LoadedArchive
 from policy_store.errors import NoActiveArchiveError, NothingToRollBackError
-from policy_store.loader import LayoutsLike, coerce_layouts, load_archive
+from policy_store.index import ArchiveEntry, ArchiveIndex, LayoutsLike, coerce_layouts, read_archive
 from policy_store.selection import MODES, Mode, Selector, check_distance_weights
-from policy_store.session import LoadedEntry
 from policy_store.weights import WeightsLike, request_vector
 
 log = logging.getLogger(__name__)
@@ -34,10 +39,10 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True, slots=True)
 class _State:
-    archive: LoadedArchive
+    archive: ArchiveIndex
     selector: Selector
     version: int
-    pinned: LoadedEntry | None = None
+    pinned: ArchiveEntry | None = None
 
 
 class Selection:
@@ -50,7 +55,7 @@ class Selection:
     __slots__ = ("_request", "archive", "entry", "mode", "version")
 
     def __init__(
-        self, entry: LoadedEntry, archive: LoadedArchive, version: int, mode: str, request: NDArray[np.float64]
+        self, entry: ArchiveEntry, archive: ArchiveIndex, version: int, mode: str, request: NDArray[np.float64]
     ) -> None:
         self.entry = entry
         self.archive = archive
@@ -81,7 +86,7 @@ class Selection:
 class PreparedArchive:
     """A validated, preloaded archive that is not active yet (`PolicyStore.prepare`)."""
 
-    archive: LoadedArchive
+    archive: ArchiveIndex
     selector: Selector
 
 
@@ -110,7 +115,13 @@ class ArchiveRecord:
 
 
 class PolicyStore:
-    """Holds the active archive and up to `history` previous ones for rollback."""
+    """Holds the active archive and up to `history` previous ones for rollback.
+
+    With `sessions=True` (the default) archives are loaded by `load_archive`: fully
+    validated, every entry able to act (`LoadedArchive`). With `sessions=False` they
+    are read by `read_archive`: manifest, layouts and checksums only (`ArchiveIndex`),
+    enough to select, pin, roll back and report, and ONNX Runtime is never imported.
+    """
 
     def __init__(
         self,
@@ -120,6 +131,7 @@ class PolicyStore:
         *,
         mode: Mode = "nearest",
         distance_weights: WeightsLike | None = None,
+        sessions: bool = True,
     ) -> None:
         if history < 0:
             raise ValueError("history must be >= 0")
@@ -129,6 +141,7 @@ class PolicyStore:
         self.expected_config_hash = expected_config_hash
         self.mode: Mode = mode
         self.distance_weights = check_distance_weights(distance_weights)
+        self.sessions = sessions
         self._state: _State | None = None
         self._previous: deque[_State] = deque(maxlen=history)  # maxlen 0 keeps nothing
         self._write_lock = threading.Lock()
@@ -137,7 +150,7 @@ class PolicyStore:
     # --- reading (lock-free) -------------------------------------------------
 
     @property
-    def active(self) -> LoadedArchive:
+    def active(self) -> ArchiveIndex:
         """The serving archive (NoActiveArchiveError before the first load)."""
         return self._current().archive
 
@@ -191,7 +204,7 @@ class PolicyStore:
 
     # --- writing (serialised) ------------------------------------------------
 
-    def load(self, path: str | Path) -> LoadedArchive:
+    def load(self, path: str | Path) -> ArchiveIndex:
         """Validate and preload a new archive, then make it active in one assignment.
 
         On any failure the active archive is untouched and the ArchiveError propagates.
@@ -205,10 +218,18 @@ class PolicyStore:
 
         Changes nothing, so a caller can record the change (audit) before it `activate`s.
         """
-        archive = load_archive(path, self.expected_layouts, self.expected_config_hash)
+        archive = self.read(path)
         return PreparedArchive(archive, archive.selector(self.distance_weights))
 
-    def activate(self, prepared: PreparedArchive) -> LoadedArchive:
+    def read(self, path: str | Path) -> ArchiveIndex:
+        """The archive at `path`, checked (and loaded, with sessions) as this store keeps them."""
+        if not self.sessions:
+            return read_archive(path, self.expected_layouts, self.expected_config_hash)
+        from policy_store.loader import load_archive  # ONNX Runtime: only for a store that runs entries
+
+        return load_archive(path, self.expected_layouts, self.expected_config_hash)
+
+    def activate(self, prepared: PreparedArchive) -> ArchiveIndex:
         """The swap half of `load`: make a prepared archive the active one."""
         archive, selector = prepared.archive, prepared.selector
         with self._write_lock:
@@ -228,13 +249,13 @@ class PolicyStore:
             archive.archive_id,
             new.version,
             len(archive.entries),
-            len(archive.sessions),
+            len(archive.files),
             archive.path,
             archive.load_seconds,
         )
         return archive
 
-    def rollback(self) -> LoadedArchive:
+    def rollback(self) -> ArchiveIndex:
         """Make the previous archive active again (the current one is discarded). Clears the pin."""
         with self._write_lock:
             if not self._previous:
@@ -244,7 +265,7 @@ class PolicyStore:
         log.info("rolled back to archive %s (v%d)", prev.archive.archive_id, prev.version)
         return prev.archive
 
-    def pin(self, entry_id: str) -> LoadedEntry:
+    def pin(self, entry_id: str) -> ArchiveEntry:
         """Serve this entry whatever the weights, until unpin() (UnknownEntryError if absent)."""
         with self._write_lock:
             s = self._current()
@@ -258,3 +279,25 @@ class PolicyStore:
             s = self._state
             if s is not None and s.pinned is not None:
                 self._state = _State(s.archive, s.selector, s.version, None)
+
+
+class ManifestStore(PolicyStore):
+    """A `PolicyStore` that reads archives without sessions (`sessions=False`): selection from the manifest."""
+
+    def __init__(
+        self,
+        expected_layouts: LayoutsLike,
+        expected_config_hash: str | None = None,
+        history: int = 5,
+        *,
+        mode: Mode = "nearest",
+        distance_weights: WeightsLike | None = None,
+    ) -> None:
+        super().__init__(
+            expected_layouts,
+            expected_config_hash,
+            history,
+            mode=mode,
+            distance_weights=distance_weights,
+            sessions=False,
+        )

@@ -17,7 +17,7 @@ import onnx
 from numpy.typing import NDArray
 from onnx import TensorProto, helper, numpy_helper
 
-from policy_store.loader import LayoutsLike, coerce_layouts
+from policy_store.index import LayoutsLike, coerce_layouts
 from policy_store.manifest import (
     SCHEMA_VERSION,
     ActionLayoutSpec,
