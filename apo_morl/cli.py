@@ -43,7 +43,12 @@ app.add_typer(audit_app, name="audit")
 
 def main() -> None:
     """Console entry point."""
-    from sim_client.mjlog import route_warnings_to_logging
+    import sys
 
-    route_warnings_to_logging()  # no MUJOCO_LOG.TXT in the user's working directory
+    # No MUJOCO_LOG.TXT in the user's working directory. Not for `serve`: its process does not
+    # import MuJoCo at all (docs/service.md), its control core and renderer install the hook.
+    if sys.argv[1:2] != ["serve"]:
+        from sim_client.mjlog import route_warnings_to_logging
+
+        route_warnings_to_logging()
     app()

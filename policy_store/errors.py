@@ -103,3 +103,16 @@ __all__ = [
     "UnknownEntryError",
     "UnsupportedSchemaError",
 ]
+
+
+def rebuild(kind: str, reason: str, path: str | Path | None) -> ArchiveError:
+    """The ArchiveError `kind` (a class name above) with this reason and path, e.g. from another process.
+
+    Its message is the one the original had: `str()` is built from reason and path alone.
+    """
+    cls = globals().get(kind)
+    if not (isinstance(cls, type) and issubclass(cls, ArchiveError)):
+        cls = ArchiveError
+    err = cls.__new__(cls)
+    ArchiveError.__init__(err, reason, path)
+    return err

@@ -16,8 +16,9 @@ from fastapi_offline import FastAPIOffline
 from starlette.datastructures import MutableHeaders
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from policy_store import ArchiveError, PolicyStore
-from policy_store.archive import LoadedArchive
+from policy_store import ArchiveError, ManifestStore, PolicyStore
+from policy_store.check import check_sessions
+from policy_store.index import ArchiveIndex
 from service import persist
 from service.api import errors
 from service.api.guard import BodyGuard
@@ -31,7 +32,6 @@ from service.runtime import SYSTEM, Runtime
 from service.settings import Settings
 from service.throttle import FailureThrottle
 from service.upload import clean_staging
-from sim_client.cell import Cell
 from sim_client.config import CellConfig
 from sim_client.layout import layouts_dict
 
@@ -59,10 +59,27 @@ def archive_path(settings: Settings) -> Path:
 
 
 def new_store(settings: Settings) -> PolicyStore:
-    """An empty store that accepts archives for this service's cell."""
-    return PolicyStore(
+    """An empty store that accepts archives for this service's cell.
+
+    Without sessions: this process selects from the manifest and never imports ONNX Runtime;
+    the control core loads every archive with its sessions (service/core.py).
+    """
+    return ManifestStore(
         layouts_dict(), expected_config_hash=CellConfig().config_hash(), history=5, mode=settings.selection_mode
     )
+
+
+def load_checked(store: PolicyStore, path: Path) -> ArchiveIndex:
+    """Validate the archive at `path` in full, then make it active (ArchiveError if it is refused).
+
+    A store without sessions checks manifest, layouts and checksums itself, and the graphs (they
+    load, their shapes, a finite bounded warm-up action) in a child process that imports ONNX
+    Runtime and exits: start-up refuses what the core would, before anything starts.
+    """
+    prepared = store.prepare(path)
+    if not store.sessions:
+        check_sessions(prepared.archive.path, store.expected_layouts, store.expected_config_hash)
+    return store.activate(prepared)
 
 
 def _brake_note(runtime: Runtime) -> str:
@@ -81,19 +98,19 @@ def restore_plan(settings: Settings) -> persist.Restore:
     return persist.plan(settings.data_dir, archive_path(settings), DEFAULT_ARCHIVE, settings.restore_state)
 
 
-def load_planned(store: PolicyStore, plan: persist.Restore, fallback: Path) -> LoadedArchive:
+def load_planned(store: PolicyStore, plan: persist.Restore, fallback: Path) -> ArchiveIndex:
     """Load the plan's archive; if the saved one fails validation, say so in the plan and load `fallback`.
 
     An ArchiveError from `fallback` itself propagates (nothing left to fall back to).
     """
     if plan.archive != fallback:
         try:
-            return store.load(plan.archive)
+            return load_checked(store, plan.archive)
         except ArchiveError as exc:
             saved = plan.saved.archive_id if plan.saved is not None else "?"
             plan.lost.append(("archive", f"archive {saved}: {plan.archive} fails validation: {exc}"))
             plan.archive = fallback
-    return store.load(fallback)
+    return load_checked(store, fallback)
 
 
 def create_app(settings: Settings, store: PolicyStore | None = None, restore: persist.Restore | None = None) -> FastAPI:
@@ -127,7 +144,7 @@ def create_app(settings: Settings, store: PolicyStore | None = None, restore: pe
             settings.data_dir / "audit.db",
             on_failure=lambda action, _: metrics.audit_failures.labels(action=action).inc(),
         )
-        runtime = Runtime(settings, policies, audit, metrics, Cell(cell_config), embedded=DEFAULT_ARCHIVE)
+        runtime = Runtime(settings, policies, audit, metrics, cell_config, embedded=DEFAULT_ARCHIVE)
         opcua = OpcUaServer(runtime, settings)
         app.state.runtime = runtime
         app.state.key_source = KeySource(settings.load_keys, settings.api_keys_file)

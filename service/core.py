@@ -24,24 +24,28 @@ import gc
 import logging
 import math
 import os
+import pickle
 import signal
+import sys
 import time
 from collections import OrderedDict
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
-from multiprocessing.connection import Connection
-from typing import Any, Literal, Protocol
+from typing import TYPE_CHECKING, Any, Literal, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
 
-from policy_store.loader import load_archive
+from policy_store.errors import ArchiveError
 from policy_store.manifest import Layouts
 from service.channel import ChannelClosedError, Reader, Writer
-from sim_client.cell import Cell
 from sim_client.config import CellConfig
-from sim_client.control import DeployedPolicy
-from sim_client.scripted import scripted_action
+
+if TYPE_CHECKING:
+    from sim_client.cell import Cell
+
+# The interface process imports this module for its messages (and unpickles them from
+# here): MuJoCo and ONNX Runtime are imported by ControlCore, in the core process only.
 
 log = logging.getLogger(__name__)
 
@@ -98,6 +102,8 @@ class Quit:
 class Ready:
     pid: int
     scheduler: str
+    render: tuple[float, NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]] | None = None
+    """the cell as it starts (Report.render), for the page before the first tick."""
 
 
 @dataclass(frozen=True)
@@ -105,6 +111,17 @@ class Loaded:
     path: str
     archive: str | None
     error: str | None = None
+    kind: str | None = None
+    """the ArchiveError's class name when loading raised one (policy_store.errors.rebuild)."""
+    reason: str | None = None
+    file: str | None = None
+
+    @classmethod
+    def failed(cls, path: str, exc: Exception) -> Loaded:
+        if isinstance(exc, ArchiveError):
+            file = str(exc.path) if exc.path is not None else None
+            return cls(path, None, f"{type(exc).__name__}: {exc}", type(exc).__name__, exc.reason, file)
+        return cls(path, None, f"{type(exc).__name__}: {exc}")
 
 
 @dataclass
@@ -257,8 +274,17 @@ class ControlCore:
     """The cell, its policy and the loop. Runs in its own process (`main`); tests drive `tick` directly."""
 
     def __init__(self, config: CoreConfig) -> None:
+        from policy_store.loader import load_archive
+        from sim_client.cell import Cell
+        from sim_client.control import DeployedPolicy
+        from sim_client.mjlog import route_warnings_to_logging
+        from sim_client.scripted import scripted_action
+
+        route_warnings_to_logging()  # MuJoCo's warnings into the service's log, not MUJOCO_LOG.TXT
+
+        self._load_archive = load_archive
         self.config = config
-        self.cell = Cell(config.cell)
+        self.cell: Cell = Cell(config.cell)
         self.stack = DeployedPolicy(self.cell)
         self.guard = GuardedPolicy(scripted_action())
         self.archives: OrderedDict[str, Any] = OrderedDict()  # archive id -> LoadedArchive
@@ -294,7 +320,7 @@ class ControlCore:
         if known is not None and known in self.archives:
             self.archives.move_to_end(known)
             return self.archives[known]
-        return self._keep(path, load_archive(path, self.config.layouts, self.config.config_hash))
+        return self._keep(path, self._load_archive(path, self.config.layouts, self.config.config_hash))
 
     def _keep(self, path: str, archive: Any) -> Any:
         self.archives[archive.archive_id] = archive
@@ -320,7 +346,9 @@ class ControlCore:
                 if out is not None:
                     out.send(Loaded(command.path, known))
             else:
-                fut = self._loader.submit(load_archive, command.path, self.config.layouts, self.config.config_hash)
+                fut = self._loader.submit(
+                    self._load_archive, command.path, self.config.layouts, self.config.config_hash
+                )
                 self._loading.append((command.path, fut))
 
     def poll_loads(self, out: Writer | None = None) -> None:
@@ -334,11 +362,15 @@ class ControlCore:
                 continue
             try:
                 reply = Loaded(path, self._keep(path, fut.result()).archive_id)
-            except Exception as exc:  # an archive the interface validated must load here too; say why not
-                reply = Loaded(path, None, f"{type(exc).__name__}: {exc}")
+            except Exception as exc:  # the ONNX checks the interface leaves to the core: say why not
+                reply = Loaded.failed(path, exc)
             if out is not None:
                 out.send(reply)
         self._loading = still
+
+    def render_state(self) -> tuple[float, NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        d = self.cell.data
+        return (self.cell.time, d.qpos.copy(), d.mocap_pos.copy(), d.mocap_quat.copy())
 
     # --- one tick -----------------------------------------------------------------------
     def tick(self, lateness: float = 0.0, started: float | None = None) -> Report:
@@ -373,7 +405,7 @@ class ControlCore:
             self.counts["late"] += 1
         snap = self._snapshot(fallback is not None)
         d = cell.data
-        render = (cell.time, d.qpos.copy(), d.mocap_pos.copy(), d.mocap_quat.copy())
+        render = self.render_state()
         at_rest = max(abs(float(v)) for v in d.qvel[:6]) < REST_SPEED
         return Report(
             snap,
@@ -486,24 +518,40 @@ class ControlCore:
                 deadline += skipped * period
 
 
-def main(config: CoreConfig, command_conn: Connection, report_conn: Connection) -> None:
-    """The core process's entry point (multiprocessing, spawn); the two ends carry raw frames."""
+def main(config: CoreConfig, command_fd: int, report_fd: int) -> None:
+    """The core process's entry point; the two pipe ends carry raw frames."""
     logging.basicConfig(level=config.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     # The interface process handles SIGINT and SIGTERM and tells the core to brake; a Ctrl-C
     # reaching the whole process group must not kill the core before the arm is at rest.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    commands, out = Reader(command_conn.fileno()), Writer(report_conn.fileno())
+    commands, out = Reader(command_fd), Writer(report_fd)
     try:
         core = ControlCore(config)
     except Exception as exc:
         with contextlib.suppress(ChannelClosedError):
-            out.send(Loaded(config.archive, None, f"{type(exc).__name__}: {exc}"))
+            out.send(Loaded.failed(config.archive, exc))
         raise SystemExit(1) from exc
     scheduler = raise_priority(config.priority)
     # What start-up allocated stays: the collector then has far less to walk on a tick.
     gc.collect()
     gc.freeze()
-    out.send(Ready(os.getpid(), scheduler))
+    out.send(Ready(os.getpid(), scheduler, core.render_state()))
     log.info("control core: pid %d, %s, period %.0f ms", os.getpid(), scheduler, config.period * 1000)
     core.serve(commands, out)
+
+
+def run(command_fd: int, report_fd: int) -> None:
+    """`python -m service.core CMD_FD REPORT_FD` (service/core_client.py); the config comes pickled on stdin."""
+    config = pickle.load(sys.stdin.buffer)
+    if not isinstance(config, CoreConfig):
+        raise SystemExit(f"control core: expected a CoreConfig on stdin, got {type(config).__name__}")
+    main(config, command_fd, report_fd)
+
+
+if __name__ == "__main__":
+    # Run from the module imported by its own name, not from `__main__`: the messages are
+    # pickled by class, and the interface process knows them as service.core.*.
+    import importlib
+
+    importlib.import_module("service.core").run(int(sys.argv[1]), int(sys.argv[2]))

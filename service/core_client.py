@@ -1,22 +1,31 @@
-"""The interface process's handle on the control core: spawn it, command it, read its reports."""
+"""The interface process's handle on the control core: start it, command it, read its reports.
+
+The core is a plain child process (`python -m service.core CMD_FD REPORT_FD`, its config
+pickled on stdin), not a multiprocessing one: the two pipe ends it needs are passed to it
+explicitly (`pass_fds`) and nothing else is, and no resource-tracker process is started.
+"""
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
 import logging
-import multiprocessing as mp
+import os
+import pickle
+import subprocess
+import sys
 from collections.abc import Callable
-from multiprocessing.connection import Connection
+from pathlib import Path
 from typing import Any
 
+from policy_store.errors import ArchiveError, rebuild
 from service.channel import ChannelClosedError, Reader, Writer, pipe
-from service.core import CoreConfig, Load, Loaded, Quit, Ready, Report, main
+from service.core import CoreConfig, Load, Loaded, Quit, Ready, Report
 
 log = logging.getLogger(__name__)
 
 START_TIMEOUT = 60.0  # s: importing MuJoCo and ONNX Runtime and loading the archive, on a busy box
-LOAD_TIMEOUT = 60.0  # s for the core to load an archive the interface process already validated
+LOAD_TIMEOUT = 60.0  # s for the core to load an archive (its sessions: the ONNX checks the interface leaves to it)
 EXIT_TIMEOUT = 5.0  # s for the core to exit after Quit before it is killed
 
 
@@ -24,8 +33,33 @@ class CoreError(Exception):
     """The control core failed to start, to load an archive, or has died."""
 
 
+class CoreRefusedError(CoreError):
+    """The core could not load an archive: `error` is the ArchiveError it met (same class and message)."""
+
+    def __init__(self, message: str, error: ArchiveError) -> None:
+        super().__init__(message)
+        self.error = error
+
+
+def _refusal(reply: Loaded, what: str) -> CoreError:
+    if reply.kind is not None and reply.reason is not None:
+        error = rebuild(reply.kind, reply.reason, reply.file)
+        return CoreRefusedError(f"{what}: {error}", error)
+    return CoreError(f"{what}: {reply.error}")
+
+
+#: Where `service` is importable from: the child imports the same code as this process.
+_ROOT = Path(__file__).resolve().parent.parent
+
+
+def child_env() -> dict[str, str]:
+    """This process's environment, with this code first on the child's PYTHONPATH."""
+    path = os.pathsep.join(filter(None, [str(_ROOT), os.environ.get("PYTHONPATH")]))
+    return {**os.environ, "PYTHONPATH": path}
+
+
 class CoreProcess:
-    """Spawns `service.core.main` and carries commands to it and reports back.
+    """Starts `python -m service.core` and carries commands to it and reports back.
 
     `on_report` runs on the event loop for every tick the core reports. `send` writes one
     command frame (atomic: commands are small), so it is safe from a signal handler.
@@ -35,7 +69,7 @@ class CoreProcess:
         self.config = config
         self.on_report = on_report
         self.on_lost = on_lost
-        self.process: mp.process.BaseProcess | None = None
+        self.process: subprocess.Popen[bytes] | None = None
         self.ready: Ready | None = None
         self._commands: Writer | None = None
         self._reports: Reader | None = None
@@ -46,20 +80,42 @@ class CoreProcess:
 
     @property
     def alive(self) -> bool:
-        return self.process is not None and self.process.is_alive() and not self.lost
+        return self.process is not None and self.process.poll() is None and not self.lost
+
+    @property
+    def exitcode(self) -> int | None:
+        """The core's exit status once reaped (-N: killed by signal N), else None."""
+        return self.process.poll() if self.process is not None else None
+
+    def wait(self, timeout: float) -> int | None:
+        """Reap the core, waiting up to `timeout` s; its exit status, None if it still runs."""
+        if self.process is None:
+            return None
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            return self.process.wait(timeout)
+        return None
 
     async def start(self) -> Ready:
         loop = asyncio.get_running_loop()
         cmd_r, cmd_w = pipe()
         rep_r, rep_w = pipe()
-        # The child's two ends travel as Connections: multiprocessing passes their fds to the
-        # spawned process (spawn, since forking a process with running threads is unsafe).
-        child_cmd, child_rep = Connection(cmd_r, writable=False), Connection(rep_w, readable=False)
-        ctx = mp.get_context("spawn")
-        process = ctx.Process(target=main, args=(self.config, child_cmd, child_rep), name="apo-morl-core")
-        process.start()
-        child_cmd.close()  # our copies: the core's end closing must read as EOF here
-        child_rep.close()
+        # A plain child (fork+exec, never a fork of this threaded process running on): it gets
+        # exactly its two pipe ends, and its config on stdin.
+        try:
+            process = subprocess.Popen(
+                [sys.executable, "-m", "service.core", str(cmd_r), str(rep_w)],
+                stdin=subprocess.PIPE,
+                pass_fds=(cmd_r, rep_w),
+                env=child_env(),
+            )
+        finally:
+            os.close(cmd_r)  # our copies: the core's end closing must read as EOF here
+            os.close(rep_w)
+        assert process.stdin is not None
+        # A few kB: the pipe holds it whether the core reads yet or not. An OSError: it died before
+        # reading it, and its reports pipe closing says so below.
+        with contextlib.suppress(OSError):
+            self._send_config(process.stdin)
         self.process = process
         self._commands = Writer(cmd_w)
         self._reports = Reader(rep_r)
@@ -92,8 +148,12 @@ class CoreProcess:
         except TimeoutError as exc:
             raise CoreError(f"the control core did not load {path} within {LOAD_TIMEOUT:g} s") from exc
         if reply.archive is None:
-            raise CoreError(f"the control core could not load {path}: {reply.error}")
+            raise _refusal(reply, f"the control core could not load {path}")
         return reply.archive
+
+    def _send_config(self, stdin: Any) -> None:
+        with stdin:
+            stdin.write(pickle.dumps(self.config, protocol=pickle.HIGHEST_PROTOCOL))
 
     def _readable(self) -> None:
         assert self._reports is not None
@@ -110,7 +170,7 @@ class CoreProcess:
                     self._ready.set_result(m)
             elif isinstance(m, Loaded):
                 if self._ready is not None and not self._ready.done() and m.archive is None:
-                    self._ready.set_exception(CoreError(f"the control core failed to start: {m.error}"))
+                    self._ready.set_exception(_refusal(m, "the control core failed to start"))
                 for fut in self._loads.pop(m.path, []):
                     if not fut.done():
                         fut.set_result(m)
@@ -130,7 +190,7 @@ class CoreProcess:
         self._loads.clear()
         if not self._quitting:
             self.lost = True
-            code = self.process.exitcode if self.process is not None else None
+            code = self.exitcode
             log.critical("control core exited unexpectedly (exit code %s): the cell is not controlled", code)
             self.on_lost()
 
@@ -142,8 +202,8 @@ class CoreProcess:
         with contextlib.suppress(CoreError):
             self.send(Quit())
         process = self.process
-        await asyncio.to_thread(process.join, EXIT_TIMEOUT)
-        if process.is_alive():
+        await asyncio.to_thread(self.wait, EXIT_TIMEOUT)
+        if process.poll() is None:
             log.error("control core did not exit within %g s; killing it", EXIT_TIMEOUT)
             self.kill()
         if self._reports is not None:
@@ -159,6 +219,6 @@ class CoreProcess:
             self._commands = None
 
     def kill(self) -> None:
-        if self.process is not None and self.process.is_alive():
+        if self.process is not None and self.process.poll() is None:
             self.process.kill()
-            self.process.join(EXIT_TIMEOUT)
+            self.wait(EXIT_TIMEOUT)

@@ -2,8 +2,12 @@
 
 The control thread leaves an immutable copy of the state after each tick
 (`Runtime.render_state`). A relay thread here hands that copy to a render
-*process*, which keeps its own model, MjData and EGL/OSMesa context, runs
-mj_forward, draws and JPEG-encodes, and sends the bytes back.
+*process*, which builds its own model from the cell's config (the interface
+process holds no MuJoCo model, nor MuJoCo), keeps its MjData and EGL/OSMesa
+context, runs mj_forward, draws and JPEG-encodes, and sends the bytes back.
+It is a plain child (`python -m service.render CMD_FD REPLY_FD`, the config
+pickled on stdin), talking over two pipes (service/channel.py): no
+multiprocessing, so no resource-tracker process either.
 
 Why a process and not just a thread: on a busy two-core box, a render thread
 either competes with the control thread for the CPU (normal priority) or, at low
@@ -23,24 +27,29 @@ import asyncio
 import contextlib
 import io
 import logging
-import multiprocessing as mp
 import os
+import pickle
+import select
 import signal
+import subprocess
+import sys
 import threading
 import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
-from multiprocessing.connection import Connection
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from prometheus_client import Counter, Gauge, Histogram
 
+from service.channel import ChannelClosedError, Reader, Writer, pipe
+
 if TYPE_CHECKING:  # the render process imports this module: keep it free of the service's heavy imports
     import mujoco
 
     from service.runtime import Runtime
+    from sim_client.config import CellConfig
 
 log = logging.getLogger(__name__)
 
@@ -103,8 +112,9 @@ class CellRenderService:
         self.error: str | None = None
         self._listeners: list[Callable[[Frame], None]] = []
         self._thread: threading.Thread | None = None
-        self._process: Any = None  # multiprocessing's SpawnProcess
-        self._conn: Connection | None = None
+        self._process: subprocess.Popen[bytes] | None = None
+        self._conn: tuple[Writer, Reader] | None = None  # (commands, replies)
+        self._replies: deque[Any] = deque()
         self._stop = threading.Event()
         self._wake = threading.Event()
         self._wanted_at = -1e9
@@ -216,23 +226,38 @@ class CellRenderService:
         self._set_active(False)
 
     def _open(self) -> None:
-        """Start the render process (spawned: forking a process with running threads is unsafe)."""
-        ctx = mp.get_context("spawn")
-        parent, child = ctx.Pipe()
-        process = ctx.Process(
-            target=render_process,
-            args=(child, self.runtime.cell.model, self.width, self.height, self.quality),
-            name="apo-morl-render",
-            daemon=True,  # multiprocessing ends it when the service exits
-        )
-        process.start()
-        child.close()
+        """Start the render process (fork+exec: never a fork of this threaded process running on).
+
+        It gets its two pipe ends and nothing else; when the service exits, its command pipe
+        reads EOF and it ends.
+        """
+        from service.core_client import child_env
+
+        cmd_r, cmd_w = pipe()
+        rep_r, rep_w = pipe()
+        try:
+            process = subprocess.Popen(
+                [sys.executable, "-m", "service.render", str(cmd_r), str(rep_w)],
+                stdin=subprocess.PIPE,
+                pass_fds=(cmd_r, rep_w),
+                env=child_env(),
+            )
+        except BaseException:
+            for fd in (cmd_w, rep_r):
+                os.close(fd)
+            raise
+        finally:
+            os.close(cmd_r)
+            os.close(rep_w)
         # Idle priority from the start: importing MuJoCo and compiling shaders is a CPU burst too.
         # (The process is single-threaded until then; its threads inherit the policy.)
-        if process.pid is not None:
-            with contextlib.suppress(AttributeError, OSError):
-                os.sched_setscheduler(process.pid, os.SCHED_IDLE, os.sched_param(0))
-        self._process, self._conn = process, parent
+        with contextlib.suppress(AttributeError, OSError):
+            os.sched_setscheduler(process.pid, os.SCHED_IDLE, os.sched_param(0))
+        self._process, self._conn = process, (Writer(cmd_w), Reader(rep_r))
+        self._replies.clear()
+        assert process.stdin is not None
+        with contextlib.suppress(OSError), process.stdin as stdin:  # OSError: it died; _recv says so
+            stdin.write(pickle.dumps((self.runtime.cell_config, self.width, self.height, self.quality)))
         reply = self._recv(START_TIMEOUT)
         if reply[0] != "ready":
             raise RenderError(f"render process failed to start: {reply[1]}")
@@ -241,19 +266,30 @@ class CellRenderService:
     def _recv(self, timeout: float) -> tuple[str, Any, float]:
         """The next reply, polling in slices so that stop() is never kept waiting."""
         assert self._conn is not None
+        replies = self._conn[1]
         deadline = time.monotonic() + timeout
-        while not self._conn.poll(0.25):
+        while not self._replies:
             if self._stop.is_set():
                 raise RenderError("stopping")
             if time.monotonic() > deadline:
                 raise RenderError(f"no answer from the render process within {timeout:g} s")
-        reply: tuple[str, Any, float] = self._conn.recv()
+            select.select([replies.fd], [], [], 0.25)
+            self._replies.extend(replies.read())
+            if replies.closed and not self._replies:
+                raise EOFError("the render process exited")
+        reply: tuple[str, Any, float] = self._replies.popleft()
         return reply
 
     def _frame(self) -> None:
         assert self._conn is not None
         state = self.runtime.render_state  # immutable; replaced (not mutated) by the control thread
-        self._conn.send((state.qpos, state.mocap_pos, state.mocap_quat))
+        if state is None:  # the core has not reported yet
+            self._stop.wait(0.1)
+            return
+        try:
+            self._conn[0].send((state.qpos, state.mocap_pos, state.mocap_quat))
+        except ChannelClosedError as exc:
+            raise EOFError(f"the render process exited: {exc}") from None
         kind, payload, elapsed = self._recv(FRAME_TIMEOUT)
         if kind != "frame":
             raise RenderError(str(payload))
@@ -268,15 +304,20 @@ class CellRenderService:
 
     def _close_process(self) -> None:
         if self._conn is not None:
-            with contextlib.suppress(OSError, ValueError):
-                self._conn.send(None)
-            self._conn.close()
+            commands, replies = self._conn
+            with contextlib.suppress(ChannelClosedError):
+                commands.send(None)
+            for end in (commands, replies):
+                with contextlib.suppress(OSError):
+                    end.close()
             self._conn = None
         if self._process is not None:
-            self._process.join(2.0)
-            if self._process.is_alive():
+            try:
+                self._process.wait(2.0)
+            except subprocess.TimeoutExpired:
                 self._process.kill()
-                self._process.join(2.0)
+                with contextlib.suppress(subprocess.TimeoutExpired):
+                    self._process.wait(2.0)
             self._process = None
 
     def _call_on_loop(self, frame: Frame | None) -> None:
@@ -304,7 +345,7 @@ class CellRenderService:
 
 
 # --- the render process ------------------------------------------------------------------
-def render_process(conn: Connection, model: mujoco.MjModel, width: int, height: int, quality: int) -> None:
+def render_process(commands: Reader, out: Writer, config: CellConfig, width: int, height: int, quality: int) -> None:
     """Loop: receive (qpos, mocap_pos, mocap_quat), answer ("frame", jpeg, seconds); None or EOF ends it."""
     # The service decides when this process ends (None, or EOF when the service is gone), not a
     # SIGTERM/SIGINT sent to the whole process group.
@@ -316,16 +357,19 @@ def render_process(conn: Connection, model: mujoco.MjModel, width: int, height: 
     except (AttributeError, OSError):  # not Linux
         os.nice(19)
     try:
-        draw = _Drawer(model, width, height, quality)
+        draw = _Drawer(config, width, height, quality)
     except Exception as exc:
-        conn.send(("error", f"{type(exc).__name__}: {exc}", 0.0))
+        out.send(("error", f"{type(exc).__name__}: {exc}", 0.0))
         return
-    conn.send(("ready", None, 0.0))
+    out.send(("ready", None, 0.0))
+    pending: deque[Any] = deque()
     while True:
-        try:
-            msg = conn.recv()
-        except EOFError:  # the service is gone
-            return
+        while not pending:
+            select.select([commands.fd], [], [])
+            pending.extend(commands.read())
+            if commands.closed and not pending:
+                return  # the service is gone
+        msg = pending.popleft()
         if msg is None:
             draw.close()
             return
@@ -333,19 +377,31 @@ def render_process(conn: Connection, model: mujoco.MjModel, width: int, height: 
         try:
             jpeg = draw(*msg)
         except Exception as exc:
-            conn.send(("error", f"{type(exc).__name__}: {exc}", 0.0))
+            out.send(("error", f"{type(exc).__name__}: {exc}", 0.0))
             return
-        conn.send(("frame", jpeg, time.perf_counter() - t0))
+        out.send(("frame", jpeg, time.perf_counter() - t0))
+
+
+def _main(command_fd: int, reply_fd: int) -> None:
+    """`python -m service.render CMD_FD REPLY_FD`; (cell config, width, height, quality) pickled on stdin."""
+    config, width, height, quality = pickle.load(sys.stdin.buffer)
+    with contextlib.suppress(ChannelClosedError):  # the service went first
+        render_process(Reader(command_fd), Writer(reply_fd), config, width, height, quality)
 
 
 class _Drawer:
     """Model, data and GL context of the render process."""
 
-    def __init__(self, model: mujoco.MjModel, width: int, height: int, quality: int) -> None:
+    def __init__(self, config: CellConfig, width: int, height: int, quality: int) -> None:
         import mujoco
 
+        from sim_client.cell import build_model
+        from sim_client.mjlog import route_warnings_to_logging
         from sim_client.render import CellRenderer
 
+        route_warnings_to_logging()
+
+        model: mujoco.MjModel = build_model(config)
         # Multisampling, shadows and reflections cost ~8x on Mesa's software rasteriser.
         model.vis.quality.offsamples = 0
         self.model, self.data, self.quality = model, mujoco.MjData(model), quality
@@ -369,3 +425,7 @@ class _Drawer:
 
     def close(self) -> None:
         self.renderer.close()
+
+
+if __name__ == "__main__":
+    _main(int(sys.argv[1]), int(sys.argv[2]))

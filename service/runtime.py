@@ -28,13 +28,13 @@ from policy_store.store import Selection
 from service import persist
 from service.audit import AuditLog, AuditUnavailableError
 from service.core import Brake, CoreConfig, Report, Run, Select, Separation, TickSnapshot
-from service.core_client import CoreError, CoreProcess
+from service.core_client import CoreError, CoreProcess, CoreRefusedError
 from service.metrics import Metrics
 from service.settings import Role, Settings
 from service.state import CellState, RunState, Source
 from service.validation import InputError, check_context, check_separation, check_weight_share, check_weights
 from sim_client import layout
-from sim_client.cell import Cell
+from sim_client.config import CellConfig
 from sim_client.safety import zone
 
 log = logging.getLogger(__name__)
@@ -130,16 +130,16 @@ class Runtime:
         store: PolicyStore,
         audit: AuditLog,
         metrics: Metrics,
-        cell: Cell | None = None,
+        cell: CellConfig | None = None,
         embedded: Path | None = None,
     ) -> None:
         self.settings = settings
         self.store = store
         self.audit = audit
         self.metrics = metrics
-        # Never stepped here: the core runs its own cell from this one's config. This one gives
-        # the page's renderer its model and the view before the first tick.
-        self.cell = cell or Cell()
+        # No cell here (nor MuJoCo): the core builds and runs it from this config, and so does
+        # the page's renderer its model.
+        self.cell_config = cell or CellConfig()
         self.adapter = _Smoother()
         #: the embedded default archive (named so in the state file, since its path moves with an upgrade).
         self.embedded = embedded
@@ -197,8 +197,8 @@ class Runtime:
         self.core_info: dict[str, Any] = {}
         self.last_switch: dict[str, Any] | None = None
         self._tasks: set[asyncio.Future[Any]] = set()
-        d = self.cell.data
-        self.render_state = RenderState(0.0, d.qpos.copy(), d.mocap_pos.copy(), d.mocap_quat.copy())
+        #: the cell as the core last reported it (None until the core is ready).
+        self.render_state: RenderState | None = None
         self.metrics.set_active_entry(self.selection.id, store.active.archive_id)
         self.metrics.archive_version.set(store.version)
 
@@ -215,7 +215,7 @@ class Runtime:
         config = CoreConfig(
             period=self.settings.control_period,
             seed=self.settings.seed,
-            cell=self.cell.cfg,
+            cell=self.cell_config,
             layouts=store.expected_layouts,
             config_hash=store.expected_config_hash,
             archive=str(self.selection.archive.path),
@@ -226,6 +226,8 @@ class Runtime:
         )
         self.core = CoreProcess(config, self._on_report, self._on_core_lost)
         ready = await self.core.start()
+        if ready.render is not None:
+            self.render_state = RenderState(*ready.render)
         self.core_info = {"pid": ready.pid, "scheduler": ready.scheduler}
         log.info("control core: pid %d, %s", ready.pid, ready.scheduler)
         self.metrics.loop_running.set(1)
@@ -249,10 +251,9 @@ class Runtime:
         self._background(self._record_core_lost())
 
     async def _record_core_lost(self) -> None:
-        process = self.core.process if self.core is not None else None
-        if process is not None:
-            await asyncio.to_thread(process.join, 2.0)  # its pipe closed first: reap it for the exit code
-        code = process.exitcode if process is not None else None
+        core = self.core
+        # Its pipe closed first: reap it for the exit code.
+        code = await asyncio.to_thread(core.wait, 2.0) if core is not None else None
         detail = "the control core exited; readyz fails until the service is restarted"
         await self._audit(SYSTEM, "core_lost", None, code, detail=detail)
 
@@ -431,7 +432,13 @@ class Runtime:
             return await self._saved(self._commit(replace(new, entry=selection.id), selection, actor, t), actor)
 
     async def load_archive(self, path: Path, actor: Actor) -> dict[str, Any]:
-        """Validate an archive (in a thread: ONNX loading takes a while), audit, then hot-swap it."""
+        """Validate an archive, audit, then hot-swap it.
+
+        Here the checks that need no ONNX Runtime (manifest, layouts, checksums, in a thread);
+        then the core loads it beside the running one, without switching, building its sessions
+        and warming every entry up: its refusal is this upload's. Only once it has loaded is the
+        change audited and selected.
+        """
         loop = asyncio.get_running_loop()
         try:
             prepared = await loop.run_in_executor(None, self.store.prepare, path)
@@ -561,6 +568,8 @@ class Runtime:
             return
         try:
             await self.core.load(str(path))
+        except CoreRefusedError as exc:
+            raise exc.error from exc  # the loader's own error: which file, and why
         except CoreError as exc:
             raise ArchiveError(str(exc), path) from exc
 

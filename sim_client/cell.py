@@ -79,16 +79,22 @@ class TickResult:
     truncated: bool
 
 
+def build_model(config: CellConfig | None = None) -> mujoco.MjModel:
+    """The cell's MuJoCo model: the scene XML with the config's timestep and sleeping."""
+    cfg = config or CellConfig()
+    m = mujoco.MjModel.from_xml_path(str(SCENE_XML))
+    m.opt.timestep = cfg.sim_dt
+    if cfg.sleep:
+        m.opt.enableflags |= int(mujoco.mjtEnableBit.mjENBL_SLEEP)
+    return m
+
+
 class Cell:
     """The MuJoCo sorting cell with its controller, sensing and KPIs."""
 
     def __init__(self, config: CellConfig | None = None) -> None:
         self.cfg = cfg = config or CellConfig()
-        m = mujoco.MjModel.from_xml_path(str(SCENE_XML))
-        m.opt.timestep = cfg.sim_dt
-        if cfg.sleep:
-            m.opt.enableflags |= int(mujoco.mjtEnableBit.mjENBL_SLEEP)
-        self.model = m
+        self.model = m = build_model(cfg)
         self.data = mujoco.MjData(m)
         self.n_sub = cfg.n_substeps
         # Name lookups, once.

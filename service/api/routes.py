@@ -18,7 +18,7 @@ from prometheus_client import generate_latest
 from prometheus_client.exposition import CONTENT_TYPE_LATEST
 
 from policy_store import ArchiveError, NothingToRollBackError, ProductionContext, UnknownEntryError
-from policy_store.session import LoadedEntry
+from policy_store.index import ArchiveEntry
 from service.api.deps import Admin, Operator, RuntimeDep, Viewer, require
 from service.api.deps import _bearer as bearer
 from service.api.errors import refusal
@@ -71,7 +71,7 @@ def _archive_info(rt: Runtime) -> ArchiveInfo:
     )
 
 
-def _entry_out(e: LoadedEntry) -> EntryOut:
+def _entry_out(e: ArchiveEntry) -> EntryOut:
     en = e.entry
     return EntryOut(
         id=en.id,
