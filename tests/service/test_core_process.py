@@ -71,3 +71,37 @@ def test_a_lost_core_fails_readiness_and_is_audited(tmp_path: Path) -> None:
         assert "control core exited unexpectedly" in svc.log()
     finally:
         svc.stop()
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        out += [int(c) for c in (task / "children").read_text().split()]
+    return out
+
+
+def _libraries(pid: int) -> set[str]:
+    with open(f"/proc/{pid}/maps") as f:
+        return {Path(line.split()[5]).name for line in f if len(line.split()) > 5 and ".so" in line}
+
+
+def test_the_interface_process_maps_neither_mujoco_nor_onnxruntime_and_has_no_resource_tracker(
+    tmp_path: Path,
+) -> None:
+    svc = start_service(tmp_path, None, dev=True)
+    try:
+        with svc.client("operator") as c:  # after some traffic: still neither library
+            assert c.put("/api/v1/priorities", json={"weights": [5, 1, 1, 1, 1, 1]}).status_code == 200
+            core = c.get("/api/v1/status").json()["core"]["pid"]
+        interface = _libraries(svc.proc.pid)
+        assert not {lib for lib in interface if "mujoco" in lib or "onnxruntime" in lib}, sorted(interface)
+        in_core = _libraries(core)
+        assert any("mujoco" in lib for lib in in_core) and any("onnxruntime" in lib for lib in in_core)
+        # Its children: the core alone (no renderer while nobody watches), and no multiprocessing
+        # resource tracker (nor any other multiprocessing child).
+        kids = _children(svc.proc.pid)
+        assert kids == [core], [Path(f"/proc/{k}/cmdline").read_bytes() for k in kids]
+        cmdline = Path(f"/proc/{core}/cmdline").read_bytes().split(b"\0")
+        assert cmdline[1:3] == [b"-m", b"service.core"], cmdline
+    finally:
+        svc.stop()

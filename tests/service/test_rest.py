@@ -13,7 +13,7 @@ import httpx
 import numpy as np
 import pytest
 
-from tests.service.conftest import Service
+from tests.service.conftest import Service, make_archive
 
 OBJ = ("throughput", "cycle_time", "energy", "precision", "wear", "safety")
 
@@ -217,6 +217,37 @@ def test_corrupt_upload_keeps_the_active_archive(service: Service, archives: dic
     with service.client("viewer") as c:
         refused = c.get("/api/v1/audit", params={"action": "archive_refused"}).json()["records"]
     assert len(refused) >= 2 and all(r["interface"] == "rest" for r in refused)
+
+
+def test_an_upload_whose_graphs_the_core_refuses_answers_the_loaders_reason(
+    service: Service, archives: dict[str, Path], tmp_path: Path
+) -> None:
+    """The interface checks manifest and checksums; the graphs are the core's Load: its error is the answer."""
+    from policy_store.manifest import read_manifest, sha256_file, write_manifest
+
+    broken = tmp_path / "broken"
+    make_archive(broken, 4, id_prefix="x")
+    policy = next(broken.rglob("*.onnx"))
+    policy.write_bytes(policy.read_bytes()[:100])  # no graph, with the checksum the manifest says
+    m = read_manifest(broken)
+    entries = [e.model_copy(update={"sha256": sha256_file(broken / e.file)}) for e in m.entries]
+    write_manifest(m.model_copy(update={"entries": entries}), broken)
+    nan = make_archive(tmp_path / "nan", 4, nan_output=True, id_prefix="n")
+    with service.client("viewer") as c:
+        before = c.get("/api/v1/archive").json()
+    with service.client("admin") as c:
+        for archive, kind, reason in (
+            (broken, "GraphLoadError", "ONNX Runtime cannot load the graph"),
+            (nan, "NonFiniteOutputError", "warm-up action is not finite"),
+        ):
+            r = c.post("/api/v1/archive", files={"archive": ("a.tar.gz", tar_dir(archive), "application/gzip")})
+            assert r.status_code == 422, r.text
+            (detail,) = r.json()["detail"]
+            assert detail["type"] == kind and reason in detail["msg"] and ".onnx" in detail["msg"], detail
+            assert "control core" not in detail["msg"], detail  # the loader's message, not a wrapper's
+            assert c.get("/api/v1/archive").json() == before
+            refused = c.get("/api/v1/audit", params={"action": "archive_refused"}).json()["records"]
+            assert any(reason in rec["detail"] for rec in refused), refused
 
 
 def test_upload_hot_swaps_and_rollback_restores(service: Service, archives: dict[str, Path]) -> None:
