@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import onnxruntime as ort
+import pytest
 
 from service.bench import _graph_program, _numpy_forward, format_table, summarise
 from tests.service.conftest import make_archive
@@ -26,13 +27,26 @@ def test_numpy_forward_matches_onnxruntime(tmp_path: Path) -> None:
     np.testing.assert_allclose(got, want, atol=1e-5)
 
 
-def test_numpy_forward_runs_the_trained_actor_graph() -> None:
-    """The shipped actor is a DAG (a set-point branch on the weights plus a residual on the state)."""
-    path = sorted(DEFAULT_ARCHIVE.glob("*.onnx"))[0]
+def test_numpy_forward_runs_the_trained_actor_graph(tmp_path: Path) -> None:
+    """The trainer's actor is a DAG (a set-point branch on the weights plus a residual on the state)."""
+    torch = pytest.importorskip("torch")
+    from training.export import export_actor
+    from training.nets import Actor
+
+    torch.manual_seed(4)
+    path = tmp_path / "actor.onnx"
+    export_actor(Actor(), path)
     sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     x = np.random.default_rng(4).uniform(0, 1, size=(8, sess.get_inputs()[0].shape[1])).astype(np.float32)
     want = sess.run(None, {sess.get_inputs()[0].name: x})[0]
     np.testing.assert_allclose(_numpy_forward(_graph_program(path))(x), want, atol=1e-5)
+
+
+def test_a_constant_set_point_graph_is_refused_by_the_numpy_floor_with_its_op() -> None:
+    """The default archive's set points are exported as constants: the floor says why it skips them."""
+    path = sorted(DEFAULT_ARCHIVE.glob("*.onnx"))[0]
+    with pytest.raises(ValueError, match=r"op (Shape|Expand|Concat) is not one an MLP policy uses"):
+        _graph_program(path)
 
 
 def test_summarise_percentiles() -> None:
