@@ -101,15 +101,16 @@ def machine() -> dict[str, Any]:
 # --- inference ---------------------------------------------------------------------
 #: One graph step: (op, input names, output name, attribute values).
 Step = tuple[str, list[str], str, dict[str, Any]]
-_OPS = ("Gemm", "MatMul", "Add", "Sub", "Mul", "Relu", "Tanh", "Slice")
+_OPS = ("Gemm", "MatMul", "Add", "Sub", "Mul", "Relu", "Tanh", "Slice", "Shape", "Concat", "Expand")
 
 
 def _graph_program(path: Path) -> tuple[list[Step], dict[str, Any], str, str]:
     """The graph as straight-line steps over named values, with its constants.
 
     Policies are small dataflow graphs (the actor adds a set-point branch on the weights
-    to a residual on the whole state), so the floor runs them step by step; any op
-    outside the few an MLP policy uses is refused with its name.
+    to a residual on the whole state; a constant set point is Shape, Concat and Expand),
+    so the floor runs them step by step; any op outside the few a policy uses is refused
+    with its name.
     """
     import onnx
     from onnx import helper, numpy_helper
@@ -152,8 +153,13 @@ def _forward(
             for ax, lo, hi, st in zip(axes, *bounds, strides, strict=True):
                 index[ax] = slice(lo, hi, st)
             plan.append(("Slice", [ins[0]], out, tuple(index)))
+        elif op == "Shape":
+            plan.append(("Shape", [ins[0]], out, (attrs.get("start", 0), attrs.get("end"))))
+        elif op == "Concat":
+            plan.append(("Concat", ins, out, int(attrs.get("axis", 0))))
         else:
             plan.append((op, ins, out, None))
+    cat = getattr(lib, "concatenate", None) or lib.cat
 
     def f(x: Any) -> Any:
         v = dict(values0)
@@ -172,6 +178,15 @@ def _forward(
                 v[out] = a + v[ins[1]]
             elif op == "Sub":
                 v[out] = a - v[ins[1]]
+            elif op == "Shape":  # as plain ints: they only feed Concat and Expand
+                v[out] = [int(d) for d in tuple(a.shape)[c[0] : c[1]]]
+            elif op == "Concat":
+                parts = [v[i] for i in ins]
+                shaped = any(isinstance(p, list) for p in parts)  # a shape being built
+                v[out] = [int(d) for p in parts for d in p] if shaped else cat(parts, c)
+            elif op == "Expand":  # ONNX Expand broadcasts both ways
+                shape = [int(d) for d in v[ins[1]]]
+                v[out] = lib.broadcast_to(a, tuple(lib.broadcast_shapes(tuple(a.shape), tuple(shape))))
             else:
                 v[out] = a * v[ins[1]]
         return v[y_name]

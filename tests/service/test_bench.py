@@ -42,11 +42,16 @@ def test_numpy_forward_runs_the_trained_actor_graph(tmp_path: Path) -> None:
     np.testing.assert_allclose(_numpy_forward(_graph_program(path))(x), want, atol=1e-5)
 
 
-def test_a_constant_set_point_graph_is_refused_by_the_numpy_floor_with_its_op() -> None:
-    """The default archive's set points are exported as constants: the floor says why it skips them."""
+def test_numpy_forward_runs_a_constant_set_point_graph() -> None:
+    """The default archive's set points are exported as constants (Shape, Concat, Expand)."""
     path = sorted(DEFAULT_ARCHIVE.glob("*.onnx"))[0]
-    with pytest.raises(ValueError, match=r"op (Shape|Expand|Concat) is not one an MLP policy uses"):
-        _graph_program(path)
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    for batch in (1, 5):
+        x = np.random.default_rng(5).uniform(0, 1, size=(batch, sess.get_inputs()[0].shape[1])).astype(np.float32)
+        want = sess.run(None, {sess.get_inputs()[0].name: x})[0]
+        got = _numpy_forward(_graph_program(path))(x)
+        assert got.shape == want.shape == (batch, 5)
+        np.testing.assert_allclose(got, want, atol=1e-7)
 
 
 def test_summarise_percentiles() -> None:
