@@ -545,6 +545,8 @@ def format_table(r: dict[str, Any]) -> str:
     ):
         if key in inf:
             rows.append((label, inf[key], ARTICLE_CLAIMS["inference"][0] if key == "onnxruntime" else ""))
+    if r.get("tick_inference_ms"):
+        rows.append(("inference, in the loop (decisions)", r["tick_inference_ms"], ""))
     rows += [
         ("tick compute", r["tick_compute_ms"], ""),
         ("tick lateness", r["tick_lateness_ms"], ""),
@@ -570,7 +572,7 @@ def format_table(r: dict[str, Any]) -> str:
         "",
         f"ticks {c['ticks']:.0f}, missed deadlines {c['missed']:.0f}, late ticks (>1 ms) {c['late']:.0f}, "
         f"fallbacks {c['fallbacks']:.0f}, switches {c['switches']:.0f}",
-        f"resident memory max {rss:.0f} MB   (article: {ARTICLE_CLAIMS['memory'][0]})"
+        f"resident memory of the interface process max {rss:.0f} MB   (article: {ARTICLE_CLAIMS['memory'][0]})"
         if rss
         else "resident memory: n/a",
         f"OPC UA notifications per subscriber: {r['opcua_notifications_per_subscriber']}, REST errors {errors}",
