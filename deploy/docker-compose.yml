@@ -42,6 +42,10 @@ services:
       - apo-data:/var/lib/apo-morl
     # The image's HEALTHCHECK polls /readyz; the control loop wants a quiet CPU.
     cpus: 2
+    # The control core asks for SCHED_FIFO 10; the service runs as uid 10001, which may
+    # take a real-time priority up to RLIMIT_RTPRIO without any capability.
+    ulimits:
+      rtprio: 10
     mem_limit: 2g
     stop_grace_period: 15s
 
