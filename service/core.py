@@ -261,8 +261,9 @@ def raise_priority(priority: int) -> str:
             return f"SCHED_FIFO {priority}"
         except (PermissionError, OSError) as exc:
             log.warning(
-                "control core: SCHED_FIFO %d refused (%s); running SCHED_OTHER. In a container, "
-                "grant CAP_SYS_NICE (docs/deploy.md)",
+                "control core: SCHED_FIFO %d refused (%s); running SCHED_OTHER. Allow it with an "
+                "RLIMIT_RTPRIO of at least that (systemd LimitRTPRIO=, docker --ulimit rtprio=) or "
+                "CAP_SYS_NICE (docs/deploy.md#real-time-priority)",
                 priority,
                 exc,
             )
