@@ -58,6 +58,29 @@ def child_env() -> dict[str, str]:
     return {**os.environ, "PYTHONPATH": path}
 
 
+def spawn_child(module: str) -> tuple[subprocess.Popen[bytes], int, int]:
+    """`python -m module CMD_FD REPORT_FD`, a plain child (fork+exec, never a fork of this threaded
+    process) that gets exactly its two pipe ends; returns it with our command-write and
+    report-read ends. Its config goes on its stdin."""
+    cmd_r, cmd_w = pipe()
+    rep_r, rep_w = pipe()
+    try:
+        process = subprocess.Popen(
+            [sys.executable, "-m", module, str(cmd_r), str(rep_w)],
+            stdin=subprocess.PIPE,
+            pass_fds=(cmd_r, rep_w),
+            env=child_env(),
+        )
+    except BaseException:
+        for fd in (cmd_w, rep_r):
+            os.close(fd)
+        raise
+    finally:
+        os.close(cmd_r)  # our copies: the child's end closing must read as EOF here
+        os.close(rep_w)
+    return process, cmd_w, rep_r
+
+
 class CoreProcess:
     """Starts `python -m service.core` and carries commands to it and reports back.
 
@@ -97,20 +120,7 @@ class CoreProcess:
 
     async def start(self) -> Ready:
         loop = asyncio.get_running_loop()
-        cmd_r, cmd_w = pipe()
-        rep_r, rep_w = pipe()
-        # A plain child (fork+exec, never a fork of this threaded process running on): it gets
-        # exactly its two pipe ends, and its config on stdin.
-        try:
-            process = subprocess.Popen(
-                [sys.executable, "-m", "service.core", str(cmd_r), str(rep_w)],
-                stdin=subprocess.PIPE,
-                pass_fds=(cmd_r, rep_w),
-                env=child_env(),
-            )
-        finally:
-            os.close(cmd_r)  # our copies: the core's end closing must read as EOF here
-            os.close(rep_w)
+        process, cmd_w, rep_r = spawn_child("service.core")
         assert process.stdin is not None
         # A few kB: the pipe holds it whether the core reads yet or not. An OSError: it died before
         # reading it, and its reports pipe closing says so below.

@@ -43,7 +43,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from prometheus_client import Counter, Gauge, Histogram
 
-from service.channel import ChannelClosedError, Reader, Writer, pipe
+from service.channel import ChannelClosedError, Reader, Writer
 
 if TYPE_CHECKING:  # the render process imports this module: keep it free of the service's heavy imports
     import mujoco
@@ -231,24 +231,9 @@ class CellRenderService:
         It gets its two pipe ends and nothing else; when the service exits, its command pipe
         reads EOF and it ends.
         """
-        from service.core_client import child_env
+        from service.core_client import spawn_child
 
-        cmd_r, cmd_w = pipe()
-        rep_r, rep_w = pipe()
-        try:
-            process = subprocess.Popen(
-                [sys.executable, "-m", "service.render", str(cmd_r), str(rep_w)],
-                stdin=subprocess.PIPE,
-                pass_fds=(cmd_r, rep_w),
-                env=child_env(),
-            )
-        except BaseException:
-            for fd in (cmd_w, rep_r):
-                os.close(fd)
-            raise
-        finally:
-            os.close(cmd_r)
-            os.close(rep_w)
+        process, cmd_w, rep_r = spawn_child("service.render")
         # Idle priority from the start: importing MuJoCo and compiling shaders is a CPU burst too.
         # (The process is single-threaded until then; its threads inherit the policy.)
         with contextlib.suppress(AttributeError, OSError):
