@@ -320,6 +320,7 @@ class Load:
     rss_bytes: list[float] = field(default_factory=list)
     ticks: list[tuple[float, float, float]] = field(default_factory=list)  # compute, lateness, inference
     switches: list[tuple[str, float]] = field(default_factory=list)
+    warm: list[float] = field(default_factory=list)  # the core's warm-up pass before deciding ticks
 
 
 async def _open_loop(client: httpx.AsyncClient, rate: float, until: float, load: Load, record: bool) -> None:
@@ -447,6 +448,7 @@ async def _collector(client: httpx.AsyncClient, start_tick: int, until: float, l
             (c, late, inf if dec else float("nan"))
             for c, late, inf, dec in zip(r["compute_s"], r["lateness_s"], r["inference_s"], r["decided"], strict=True)
         ]
+        load.warm += [w for w in r.get("warm_s", []) if w > 0]
         load.switches += [(s["interface"], s["latency_s"]) for s in r["switches"]]
         last = r["first_tick"] + n - 1 if n else last
         with contextlib.suppress(httpx.HTTPError, ValueError):
@@ -520,6 +522,7 @@ def report(
         "tick_compute_ms": summarise(ticks[:, 0]),
         "tick_lateness_ms": summarise(ticks[:, 1]),
         "tick_inference_ms": summarise(ticks[:, 2]),
+        "tick_warm_ms": summarise(load.warm),
         "switch_rest_ms": summarise([v for i, v in load.switches if i == "rest"]),
         "switch_opcua_ms": summarise([v for i, v in load.switches if i == "opcua"]),
         "rest_request_ms": summarise(load.rest),
@@ -547,6 +550,8 @@ def format_table(r: dict[str, Any]) -> str:
             rows.append((label, inf[key], ARTICLE_CLAIMS["inference"][0] if key == "onnxruntime" else ""))
     if r.get("tick_inference_ms"):
         rows.append(("inference, in the loop (decisions)", r["tick_inference_ms"], ""))
+    if r.get("tick_warm_ms"):
+        rows.append(("warm-up pass before the deadline", r["tick_warm_ms"], ""))
     rows += [
         ("tick compute", r["tick_compute_ms"], ""),
         ("tick lateness", r["tick_lateness_ms"], ""),

@@ -54,6 +54,12 @@ LATE_THRESHOLD = 0.001  # s: a tick starting later than this after its deadline 
 ARCHIVES_KEPT = 6  # loaded archives the core keeps (the active one and the store's rollback history)
 REST_SPEED = 1e-3  # rad/s: the fastest joint below this is "at rest"
 ORPHAN_BRAKE_TICKS = 40  # ticks the core brakes for when the interface process vanished, before it exits
+# How long before a deciding tick's deadline the core runs the entry's inference once, output
+# discarded. After a 50 ms sleep, the first ONNX Runtime call on this 2-core VM takes
+# p50 0.29 / p99 0.47 ms, whatever the graph; right after a warm-up call, 0.05 / 0.11 ms.
+# The warmth is gone after a further 2 ms of sleep (p50 0.15), so the core spins the rest.
+# docs/service.md#inference-in-the-loop.
+WARM_LEAD = 0.001
 
 
 # --- commands (interface -> core) --------------------------------------------------------
@@ -168,6 +174,7 @@ class Report:
     fallback: str | None
     counts: dict[str, int]  # ticks, late, missed, fallbacks, dropped_reports: the core's own
     switch: int | None  # the token of the Select this tick applied first
+    warm_s: float  # the warm-up pass before this tick's deadline (observation and inference), 0 if none
     render: tuple[float, NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]
     at_rest: bool
 
@@ -185,6 +192,7 @@ class CoreConfig:
     entry: str
     run: RunState = "stopped"
     priority: int = 10  # SCHED_FIFO priority to ask for; 0: stay SCHED_OTHER
+    warm_lead: float = WARM_LEAD  # s before a deciding tick's deadline to warm its path; 0: no warm-up
     log_level: int = logging.INFO
 
 
@@ -308,6 +316,7 @@ class ControlCore:
             "episodes": 0,
         }
         self._held_fallback: str | None = None
+        self._warm_obs = self.cell.observation()  # any valid observation: the graph's path is the same
         # Archives load on a thread of their own: ONNX sessions take a while to build, and the
         # loop goes on meanwhile. The loop thread alone touches `archives`.
         self._loader = ThreadPoolExecutor(max_workers=1, thread_name_prefix="core-load")
@@ -374,7 +383,19 @@ class ControlCore:
         return (self.cell.time, d.qpos.copy(), d.mocap_pos.copy(), d.mocap_quat.copy())
 
     # --- one tick -----------------------------------------------------------------------
-    def tick(self, lateness: float = 0.0, started: float | None = None) -> Report:
+    def warm(self) -> float:
+        """Run the entry's inference once on a stored observation and discard the output.
+
+        Pure: `act` has no state, so the tick that follows decides exactly as it would
+        have. Returns the seconds it took.
+        """
+        t0 = time.perf_counter()
+        # An error here is the decision's own: the tick meets it again, falls back and logs it.
+        with contextlib.suppress(Exception):
+            self.entry.act(self._warm_obs)
+        return time.perf_counter() - t0
+
+    def tick(self, lateness: float = 0.0, started: float | None = None, warm_s: float = 0.0) -> Report:
         t0 = time.perf_counter()
         started = time.monotonic() if started is None else started
         cell = self.cell
@@ -418,6 +439,7 @@ class ControlCore:
             fallback,
             dict(self.counts),
             switch,
+            warm_s,
             render,
             at_rest,
         )
@@ -481,10 +503,18 @@ class ControlCore:
     def serve(self, commands: Reader, out: Writer) -> None:
         """Tick on the absolute 20 Hz grid until Quit, or until the interface process is gone."""
         period = round(self.config.period * 1e9)
+        lead = round(self.config.warm_lead * 1e9)
         deadline = time.monotonic_ns()
         orphaned = 0
         while True:
-            sleep_until(deadline)
+            warm_s = 0.0
+            if lead and self.stack.decides_next:
+                sleep_until(deadline - lead)
+                warm_s = self.warm()
+                while time.monotonic_ns() < deadline:
+                    pass  # spin: sleeping again would undo the warm-up (measured, see WARM_LEAD)
+            else:
+                sleep_until(deadline)
             start = time.monotonic_ns()
             quit_ = False
             for command in commands.read():
@@ -499,7 +529,7 @@ class ControlCore:
                 log.critical("control core: the interface process is gone; braking, then exiting")
                 self.braking = self.braking or "interface process gone"
                 orphaned = 1
-            report = self.tick((start - deadline) / 1e9, start / 1e9)
+            report = self.tick((start - deadline) / 1e9, start / 1e9, warm_s)
             try:
                 if not out.try_send(report):
                     self.counts["dropped_reports"] += 1

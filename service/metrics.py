@@ -19,6 +19,12 @@ class Metrics:
         self.inference = Histogram(
             "apo_inference_seconds", "ONNX policy inference per tick", buckets=BUCKETS, registry=r
         )
+        self.inference_warm = Histogram(
+            "apo_inference_warm_seconds",
+            "the warm-up pass (observation and inference, discarded) before a deciding tick's deadline",
+            buckets=BUCKETS,
+            registry=r,
+        )
         self.tick_compute = Histogram(
             "apo_tick_compute_seconds", "compute of one control tick", buckets=BUCKETS, registry=r
         )

@@ -203,7 +203,7 @@ class Runtime:
         self._inference: deque[float] = deque(maxlen=WINDOW)
         self._switch_latency: deque[float] = deque(maxlen=200)
         # Raw samples for the latency benchmark: 20 minutes of ticks, the last 5000 switches.
-        self.samples: deque[tuple[int, float, float, float, bool]] = deque(maxlen=SAMPLES)
+        self.samples: deque[tuple[int, float, float, float, bool, float]] = deque(maxlen=SAMPLES)
         self.switch_samples: deque[tuple[int, str, float]] = deque(maxlen=5000)
         # Stops and e-stops until a report shows them run; the stop port's threads append to
         # `_halts_sent` (a deque: thread-safe), the event loop moves them to `_halts_waiting`.
@@ -843,7 +843,11 @@ class Runtime:
         if report.decided:
             self._inference.append(report.inference_s)
             m.inference.observe(report.inference_s)
-        self.samples.append((now["ticks"], report.compute_s, lateness, report.inference_s, report.decided))
+        if report.warm_s:
+            m.inference_warm.observe(report.warm_s)
+        self.samples.append(
+            (now["ticks"], report.compute_s, lateness, report.inference_s, report.decided, report.warm_s)
+        )
         m.tick_compute.observe(report.compute_s)
         m.fallback_active.set(1 if report.fallback else 0)
         if report.fallback:

@@ -327,6 +327,8 @@ def report(
         "lateness_ms": summarise(np.asarray(samples["lateness_s"])),
         "compute_ms": summarise(np.asarray(samples["compute_s"])),
         "inference_ms": summarise(inference),
+        # The core's warm-up pass before each deciding tick's deadline: off the critical path.
+        "warm_ms": summarise(np.asarray([w for w in samples.get("warm_s", []) if w > 0])),
         "rss_mb": [
             {"after": p, "total": round(sum(r.values()), 1), "processes": r}
             for p, r in zip(["start"] + [ph.name for ph, _ in phases], rss, strict=True)
@@ -367,6 +369,10 @@ def format_table(r: dict[str, Any]) -> str:
         f"control core: {r['core']}",
         f"ticks {r['counts'].get('ticks')}, missed deadlines {r['counts'].get('missed')}, "
         f"late (> 1 ms) {r['counts'].get('late')}, dropped reports {r['counts'].get('dropped_reports')}",
+        f"in-loop inference p50 / p99 {r['inference_ms'].get('p50', 0):.3f} / "
+        f"{r['inference_ms'].get('p99', 0):.3f} ms; "
+        f"warm-up pass before the deadline p50 / p99 {r.get('warm_ms', {}).get('p50', 0):.3f} / "
+        f"{r.get('warm_ms', {}).get('p99', 0):.3f} ms",
         "",
         "| phase | requests | lateness p99 ms | max ms | in-loop inference p99 ms | stop-port e-stops "
         "| e-stop p50 / p99 / max ms, from sent | p99 from received "

@@ -166,6 +166,10 @@ class LoopSamples(BaseModel):
     lateness_s: list[float]
     inference_s: list[float] = Field(description="policy inference of each tick, 0 on a tick that held its action")
     decided: list[bool] = Field(description="whether the policy ran on each tick (every decision_ticks)")
+    warm_s: list[float] = Field(
+        default_factory=list,
+        description="the warm-up pass before each tick's deadline (observation and inference, discarded), 0 if none",
+    )
     switches: list[SwitchSample]
     halts: list[HaltSample] = Field(default_factory=list, description="the last stops and e-stops, received to applied")
     counts: dict[str, int]
