@@ -54,12 +54,12 @@ LATE_THRESHOLD = 0.001  # s: a tick starting later than this after its deadline 
 ARCHIVES_KEPT = 6  # loaded archives the core keeps (the active one and the store's rollback history)
 REST_SPEED = 1e-3  # rad/s: the fastest joint below this is "at rest"
 ORPHAN_BRAKE_TICKS = 40  # ticks the core brakes for when the interface process vanished, before it exits
-# How long before a deciding tick's deadline the core runs the entry's inference once, output
-# discarded. After a 50 ms sleep, the first ONNX Runtime call on this 2-core VM takes
-# p50 0.29 / p99 0.47 ms, whatever the graph; right after a warm-up call, 0.05 / 0.11 ms.
-# The warmth is gone after a further 2 ms of sleep (p50 0.15), so the core spins the rest.
-# docs/service.md#inference-in-the-loop.
-WARM_LEAD = 0.001
+# How long before a deciding tick's deadline the core runs that decision's path, output
+# discarded (`ControlCore.warm`). After a 50 ms sleep the first ONNX Runtime call on this
+# 2-core VM takes p50 0.29 / p99 0.47 ms, whatever the graph; right after a warm-up call,
+# 0.05 / 0.11 ms. The warmth is gone after a further 2 ms of sleep (p50 0.15), so the core
+# spins the rest of the lead. docs/service.md#inference-in-the-loop.
+WARM_LEAD = 0.0015
 
 
 # --- commands (interface -> core) --------------------------------------------------------
@@ -316,7 +316,6 @@ class ControlCore:
             "episodes": 0,
         }
         self._held_fallback: str | None = None
-        self._warm_obs = self.cell.observation()  # any valid observation: the graph's path is the same
         # Archives load on a thread of their own: ONNX sessions take a while to build, and the
         # loop goes on meanwhile. The loop thread alone touches `archives`.
         self._loader = ThreadPoolExecutor(max_workers=1, thread_name_prefix="core-load")
@@ -384,15 +383,23 @@ class ControlCore:
 
     # --- one tick -----------------------------------------------------------------------
     def warm(self) -> float:
-        """Run the entry's inference once on a stored observation and discard the output.
+        """Run the next decision's path (observation, inference, the guard's check) and discard it.
 
-        Pure: `act` has no state, so the tick that follows decides exactly as it would
-        have. Returns the seconds it took.
+        On the entry the next tick will run (a pending Select's, once its archive is loaded).
+        Twice: after the sleep, one pass leaves the decision at p50 0.15 ms, two at 0.09
+        (measured in the core on this VM). Pure: the observation reads the cell and `act`
+        has no state, so the tick that follows decides exactly as it would have. Returns
+        the seconds it took.
         """
         t0 = time.perf_counter()
+        entry = self.entry
+        if self.pending is not None:
+            archive = self.archives.get(self.pending.archive)
+            entry = archive.by_id.get(self.pending.entry, entry) if archive is not None else entry
         # An error here is the decision's own: the tick meets it again, falls back and logs it.
         with contextlib.suppress(Exception):
-            self.entry.act(self._warm_obs)
+            for _ in range(2):
+                np.all(np.isfinite(entry.act(self.cell.observation())))
         return time.perf_counter() - t0
 
     def tick(self, lateness: float = 0.0, started: float | None = None, warm_s: float = 0.0) -> Report:
@@ -500,6 +507,16 @@ class ControlCore:
         )
 
     # --- the loop -------------------------------------------------------------------------
+    def _drain(self, commands: Reader, out: Writer) -> bool:
+        """Apply every command that has arrived; True on Quit (the rest still applied)."""
+        quit_ = False
+        for command in commands.read():
+            if isinstance(command, Quit):
+                quit_ = True
+            else:
+                self.apply(command, out)
+        return quit_
+
     def serve(self, commands: Reader, out: Writer) -> None:
         """Tick on the absolute 20 Hz grid until Quit, or until the interface process is gone."""
         period = round(self.config.period * 1e9)
@@ -508,21 +525,22 @@ class ControlCore:
         orphaned = 0
         while True:
             warm_s = 0.0
-            if lead and self.stack.decides_next:
+            if lead:
+                # Wake early and read what came meanwhile: a Select makes this tick decide,
+                # on its new entry, and that decision is warmed too.
                 sleep_until(deadline - lead)
-                warm_s = self.warm()
-                while time.monotonic_ns() < deadline:
-                    pass  # spin: sleeping again would undo the warm-up (measured, see WARM_LEAD)
+                if self._drain(commands, out):
+                    return
+                if self.stack.decides_next or self.pending is not None:
+                    warm_s = self.warm()
+                    while time.monotonic_ns() < deadline:
+                        pass  # spin: sleeping again would undo the warm-up (measured, see WARM_LEAD)
+                else:
+                    sleep_until(deadline)
             else:
                 sleep_until(deadline)
             start = time.monotonic_ns()
-            quit_ = False
-            for command in commands.read():
-                if isinstance(command, Quit):
-                    quit_ = True
-                else:
-                    self.apply(command, out)
-            if quit_:
+            if self._drain(commands, out):
                 return  # no further tick: the arm stays where the interface last saw it
             self.poll_loads(out)
             if commands.closed and not orphaned:
