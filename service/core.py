@@ -60,6 +60,7 @@ ORPHAN_BRAKE_TICKS = 40  # ticks the core brakes for when the interface process 
 # 0.05 / 0.11 ms. The warmth is gone after a further 2 ms of sleep (p50 0.15), so the core
 # spins the rest of the lead. docs/service.md#inference-in-the-loop.
 WARM_LEAD = 0.0015
+WARM_PASS_NS = 600_000  # both passes take p50 0.95, p99 1.5 ms cold: the second runs only with this left
 
 
 # --- commands (interface -> core) --------------------------------------------------------
@@ -382,16 +383,18 @@ class ControlCore:
         return (self.cell.time, d.qpos.copy(), d.mocap_pos.copy(), d.mocap_quat.copy())
 
     # --- one tick -----------------------------------------------------------------------
-    def warm(self) -> float:
+    def warm(self, until: int | None = None) -> float:
         """Run the next decision's path (observation, inference, the guard's check) and discard it.
 
         On the entry the next tick will run (a pending Select's, once its archive is loaded).
         Twice: after the sleep, one pass leaves the decision at p50 0.15 ms, two at 0.09
         (measured in the core on this VM). Pure: the observation reads the cell and `act`
         has no state, so the tick that follows decides exactly as it would have. Returns
-        the seconds it took.
+        the seconds it took. `until`: the deadline (monotonic ns); the second pass runs only
+        if it fits before it.
         """
         t0 = time.perf_counter()
+        until = time.monotonic_ns() + 10**9 if until is None else until
         entry = self.entry
         if self.pending is not None:
             archive = self.archives.get(self.pending.archive)
@@ -400,6 +403,8 @@ class ControlCore:
         with contextlib.suppress(Exception):
             for _ in range(2):
                 np.all(np.isfinite(entry.act(self.cell.observation())))
+                if time.monotonic_ns() > until - WARM_PASS_NS:
+                    break  # a slow first pass: no time for the second without starting late
         return time.perf_counter() - t0
 
     def tick(self, lateness: float = 0.0, started: float | None = None, warm_s: float = 0.0) -> Report:
@@ -532,7 +537,7 @@ class ControlCore:
                 if self._drain(commands, out):
                     return
                 if self.stack.decides_next or self.pending is not None:
-                    warm_s = self.warm()
+                    warm_s = self.warm(deadline)
                     while time.monotonic_ns() < deadline:
                         pass  # spin: sleeping again would undo the warm-up (measured, see WARM_LEAD)
                 else:
