@@ -394,18 +394,19 @@ class ControlCore:
         if it fits before it.
         """
         t0 = time.perf_counter()
-        until = time.monotonic_ns() + 10**9 if until is None else until
-        entry = self.entry
-        if self.pending is not None:
-            archive = self.archives.get(self.pending.archive)
-            entry = archive.by_id.get(self.pending.entry, entry) if archive is not None else entry
+        entry = (self._selected(self.pending) if self.pending is not None else None) or self.entry
         # An error here is the decision's own: the tick meets it again, falls back and logs it.
         with contextlib.suppress(Exception):
             for _ in range(2):
                 np.all(np.isfinite(entry.act(self.cell.observation())))
-                if time.monotonic_ns() > until - WARM_PASS_NS:
+                if until is not None and time.monotonic_ns() > until - WARM_PASS_NS:
                     break  # a slow first pass: no time for the second without starting late
         return time.perf_counter() - t0
+
+    def _selected(self, p: Select) -> Any:
+        """The entry a Select names, or None while its archive is not loaded here."""
+        archive = self.archives.get(p.archive)
+        return archive.by_id.get(p.entry) if archive is not None else None
 
     def tick(self, lateness: float = 0.0, started: float | None = None, warm_s: float = 0.0) -> Report:
         t0 = time.perf_counter()
@@ -414,8 +415,7 @@ class ControlCore:
         switch = None
         p, self.pending = self.pending, None
         if p is not None:
-            archive = self.archives.get(p.archive)
-            entry = archive.by_id.get(p.entry) if archive is not None else None
+            entry = self._selected(p)
             if entry is None:
                 log.error("select %s/%s: not loaded in the core; keeping %s", p.archive, p.entry, self.entry.id)
             else:
