@@ -23,7 +23,7 @@ from sim_client.config import SCENE_XML, CellConfig
 from sim_client.controller import Command, PickPlaceController, Sensed, Settings
 from sim_client.kpis import KpiAccumulator
 from sim_client.motion import ACCEL_LIMIT, JERK_LIMIT, JointInterpolator
-from sim_client.perception import Camera, Track
+from sim_client.perception import Camera, Track, visible_pose
 from sim_client.safety import SafetyVerdict, bound_action, filter_action
 
 Vec = NDArray[np.float64]
@@ -428,10 +428,11 @@ class Cell:
         for p in self.parts:
             if p.state != "belt":
                 continue
-            pos, yaw, _ = self.part_pose(p.index)
+            pos, _, rot = self.part_pose(p.index)
             if not (specs.BELT_Y_START <= pos[1] <= specs.BELT_Y_END):
                 continue
-            x, y, yw, dims = self.camera.measure(pos, yaw, p.spec.dims)
+            yaw, seen = visible_pose(rot, p.spec.dims)
+            x, y, yw, dims = self.camera.measure(pos, yaw, seen)
             self.tracks.setdefault(p.index, Track()).update(x, y, yw, dims, self.belt_travel)
 
     # --- accounting --------------------------------------------------------------

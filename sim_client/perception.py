@@ -38,13 +38,39 @@ def station_of(type_index: int) -> str:
 #: slips on the belt or is nudged.
 TRACK_WINDOW = 8
 
+#: A measured (L, W, H) this far (m, Euclidean) from a track's mean is a part
+#: that fell onto another face: 6 sigma of the camera's 2 mm noise, below the
+#: 14 mm that the thinnest prism changes by when it rolls onto its side.
+DIMS_JUMP = 0.012
+
+
+Dims = tuple[float, float, float]
+
+
+def visible_pose(rot: NDArray[np.float64], dims: Dims) -> tuple[float, Dims]:
+    """Yaw and (L, W, H) that a top-down camera sees of a box part with rotation `rot`.
+
+    Upright (body z vertical) that is the body's yaw and its nominal dimensions. A
+    part knocked onto another face shows another footprint: its yaw is the heading
+    of its first horizontal axis and its height the dimension along the vertical
+    one. Reading the heading of the body's x axis instead, once that axis stood
+    up, put the jaws 40 degrees off a rolled-over cube, and the next grasp pressed
+    it into the belt with 86 N (issue 11, seed 70 009).
+    """
+    up = int(np.argmax(np.abs(rot[2])))
+    if up == 2:
+        return math.atan2(rot[1, 0], rot[0, 0]), dims
+    i, j = (k for k in range(3) if k != up)
+    return math.atan2(rot[1, i], rot[0, i]), (dims[i], dims[j], dims[up])
+
 
 @dataclass
 class Track:
     """Running estimate of one part, in belt coordinates.
 
     Pose terms are exponentially weighted (a plain mean for the first
-    TRACK_WINDOW samples); the dimensions, which never change, are a plain mean.
+    TRACK_WINDOW samples); the dimensions are a plain mean, restarted (with the
+    yaw) when a measurement jumps by DIMS_JUMP: the part fell onto another face.
     """
 
     n: int = 0
@@ -53,6 +79,7 @@ class Track:
     yaw_c: float = 0.0  # mean of cos(2 yaw): parts are symmetric under a half turn
     yaw_s: float = 0.0
     dims_sum: NDArray[np.float64] = field(default_factory=lambda: np.zeros(3))
+    dims_n: int = 0
 
     def update(self, x: float, y: float, yaw: float, dims: NDArray[np.float64], travel: float) -> None:
         self.n += 1
@@ -61,7 +88,12 @@ class Track:
         self.b += a * (y - travel - self.b)
         self.yaw_c += a * (math.cos(2 * yaw) - self.yaw_c)
         self.yaw_s += a * (math.sin(2 * yaw) - self.yaw_s)
+        if self.dims_n and float(np.linalg.norm(dims - self.dims_sum / self.dims_n)) > DIMS_JUMP:
+            self.dims_sum, self.dims_n = np.array(dims, dtype=np.float64), 1
+            self.yaw_c, self.yaw_s = math.cos(2 * yaw), math.sin(2 * yaw)
+            return
         self.dims_sum += dims
+        self.dims_n += 1
 
     def position(self, travel: float) -> tuple[float, float]:
         return self.x, self.b + travel
@@ -73,7 +105,7 @@ class Track:
 
     @property
     def dims(self) -> NDArray[np.float64]:
-        return self.dims_sum / self.n
+        return self.dims_sum / self.dims_n
 
 
 class Camera:

@@ -164,3 +164,31 @@ def test_a_fast_descent_onto_a_moving_belt_stops_at_the_grasp_height() -> None:
     assert descents >= 10
     assert lowest > -0.002, f"the set point went {-lowest * 1000:.1f} mm below the grasp height"
     assert cell.kpi.collisions == 0, cell.kpi.collision_kinds
+
+
+def test_a_rolled_over_cube_is_grasped_without_pressing_it_into_the_belt() -> None:
+    """Issue 11, seed 70 009: the default archive's set point g09, the person nearby.
+
+    The reduced speed slows the arm while its fingers are down beside a cube on the
+    moving belt; the cube runs into a finger and rolls onto a side face. The camera
+    read the heading of the cube's now vertical x axis as its yaw, the jaws came down
+    40 degrees off, and the finger pressed the cube into the belt with 86 N (a
+    collision). Read by its footprint, the cube is taken cleanly.
+    """
+    from sim_client.control import DeployedPolicy
+    from sim_client.sweep import _Constant
+
+    cell = Cell(CellConfig())
+    runner = DeployedPolicy(cell)
+    policy = _Constant(np.array([-0.093, -0.774, 0.219, -0.999, -0.999], dtype=np.float32))
+    runner.reset(70009)
+    tipped: set[int] = set()
+    while True:
+        result = runner.tick(policy).result
+        for p in cell.parts:
+            if p.state == "belt" and abs(cell.part_pose(p.index)[2][2, 2]) < 0.1:
+                tipped.add(p.index)
+        if result.terminated or result.truncated:
+            break
+    assert tipped, "the episode no longer rolls a part over: this test needs another seed"
+    assert cell.kpi.collisions == 0, dict(cell.kpi.collision_kinds)
