@@ -40,7 +40,7 @@ from numpy.typing import NDArray
 from sim_client.layout import N_OBJECTIVES
 from training.evaluate import hypervolume
 from training.racing import mean_ci, mean_kpis
-from training.seeds import CERTIFICATION_SEEDS
+from training.seeds import CERTIFICATION_ESTIMATE, CERTIFICATION_SEEDS
 from training.selection_pool import EpisodeResult, PolicySpec
 
 #: run(spec, weights, seeds) -> one (scores, KPI summary, ticks) per seed, in seed order
@@ -51,7 +51,7 @@ Progress = Callable[[int, int], None]
 Unit = tuple[int, int | None]
 
 SCRIPTED_LABEL = "scripted"
-ESTIMATE_EPISODES = 10
+ESTIMATE_EPISODES = CERTIFICATION_ESTIMATE
 
 
 @dataclass

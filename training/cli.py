@@ -12,6 +12,8 @@ from typing import Annotated
 import typer
 from rich.console import Console
 
+from training.seeds import CERTIFICATION_ESTIMATE
+
 console = Console()
 if not console.is_terminal:
     console = Console(width=160)
@@ -115,7 +117,9 @@ def certify(
     episodes: Annotated[
         int, typer.Option(min=2, max=30, help="Held-out episodes (20010 ..) screening each policy for collisions.")
     ] = 30,
-    estimate: Annotated[int, typer.Option(min=2, help="Of those, the episodes behind each stored estimate.")] = 10,
+    estimate: Annotated[
+        int, typer.Option(min=2, help="Of those, the episodes behind each stored estimate.")
+    ] = CERTIFICATION_ESTIMATE,
     workers: Annotated[int, typer.Option(min=1, help="Worker processes.")] = 2,
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
 ) -> None:

@@ -6,6 +6,7 @@ from dataclasses import asdict, dataclass, field
 from typing import Any, Literal
 
 from training.preferences import A2Rule
+from training.seeds import CERTIFICATION_ESTIMATE
 
 Budget = Literal["smoke", "small", "full"]
 
@@ -96,8 +97,8 @@ class ApoMorlConfig:
     certify_episodes: int = 30
     """held-out episodes (CERTIFICATION_SEEDS) screening each archive policy for collisions after
     the race (training.certify); 0 turns the certification off."""
-    certify_estimate: int = 10
-    """of those, how many give each entry's stored mean and CI."""
+    certify_estimate: int = CERTIFICATION_ESTIMATE
+    """of those, how many give each entry's stored mean and CI (all of them: docs/training.md)."""
     checkpoint_every: int = 20
     """episodes between checkpoints."""
     seed: int = 0

@@ -70,7 +70,7 @@ def export_actor(actor: Actor, path: Path) -> None:
     still compares the file with the whole actor.
     """
     actor = actor.eval()
-    module: torch.nn.Module = ConstantActor(actor) if actor.is_constant() else actor
+    module: torch.nn.Module = ConstantActor(actor).eval() if actor.is_constant() else actor
     example = torch.zeros(1, layout.OBSERVATION.size)
     batch = torch.export.Dim("batch", min=1, max=4096)
     torch.onnx.export(

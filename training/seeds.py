@@ -24,8 +24,12 @@ SELECTION_SEEDS: Final = tuple(range(20_000, 20_100))
 #: The racing's seeds at the default 10 selection episodes (ApoMorlConfig.archive_episodes).
 RACING_SEEDS: Final = SELECTION_SEEDS[:10]
 #: Held-out seeds of the certification after the race: inside the selection band, after the
-#: racing's. The first 10 give an entry's stored estimate; all 30 screen it for collisions.
+#: racing's. All 30 give an entry's stored estimate and screen it for collisions.
 CERTIFICATION_SEEDS: Final = tuple(range(20_010, 20_040))
+#: Of those, the episodes behind each certified entry's stored estimate: all of them.
+#: Every entry runs the same seeds, so a lucky or unlucky set shifts them all together;
+#: 30 shrink that shared shift by sqrt(3) against 10 (docs/training.md).
+CERTIFICATION_ESTIMATE: Final = 30
 TEST_SEEDS: Final = tuple(range(60_000, 60_100))
 #: The default archive's calibration check: fresh seeds beyond the test range.
 CALIBRATION_SEEDS: Final = tuple(range(70_000, 70_100))

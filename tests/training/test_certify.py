@@ -104,13 +104,14 @@ def test_stored_estimates_come_from_the_held_out_episodes_not_the_race() -> None
     rows = raced(world, [1])
     cert = certify(world, rows)
     assert len(cert.rows) == len(GRID) and not cert.uses_scripted
-    held_out = np.array([world._scores(1, s) for s in CERTIFICATION_SEEDS[:10]])
+    # By default all 30 held-out episodes give the estimate (training.seeds.CERTIFICATION_ESTIMATE).
+    held_out = np.array([world._scores(1, s) for s in CERTIFICATION_SEEDS])
     for row, race in zip(cert.rows, rows, strict=True):
-        assert row["seeds"] == list(CERTIFICATION_SEEDS[:10]) and row["episodes"] == 10
+        assert row["seeds"] == list(CERTIFICATION_SEEDS) and row["episodes"] == 30
         np.testing.assert_allclose(row["scores"], held_out)
         np.testing.assert_allclose(row["mean"], held_out.mean(axis=0))
         sd = held_out.std(axis=0, ddof=1)
-        np.testing.assert_allclose(row["ci95"], 2.2621571627 * sd / np.sqrt(10), rtol=1e-6)
+        np.testing.assert_allclose(row["ci95"], 2.0452296421 * sd / np.sqrt(30), rtol=1e-6)
         assert not np.allclose(row["mean"], race["mean"])  # different seeds, different episodes
         # The race's estimate is kept beside it, for reference.
         assert row["race"]["mean"] == race["mean"] and row["race"]["seeds"] == list(RACING_SEEDS)
@@ -151,7 +152,7 @@ def test_a_policy_colliding_on_a_held_out_seed_is_replaced_by_the_scripted_set_p
     assert fallback["fallback_for"] == {"snapshot": 2, "label": "setpoint2"}
     assert fallback["race"] is None and fallback["collisions"] == 0
     np.testing.assert_allclose(
-        fallback["mean"], np.mean([world._scores(SCRIPTED_SID, s) for s in CERTIFICATION_SEEDS[:10]], axis=0)
+        fallback["mean"], np.mean([world._scores(SCRIPTED_SID, s) for s in CERTIFICATION_SEEDS], axis=0)
     )
     assert cert.report["removed"] == [
         {"snapshot": 2, "conditioning": None, "label": "setpoint2", "grids": [2], "collisions": 1}
