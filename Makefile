@@ -47,14 +47,14 @@ pytest: $(VENV)/.full
 default-archive: $(VENV)/.full
 	$(BIN)/apo-morl train --algo apo-morl --seed 0 --out runs/default --no-evaluate
 	$(BIN)/apo-morl export runs/default --out policy_store/default_archive
-	$(BIN)/apo-morl assess policy_store/default_archive --seeds 30 --out docs/results/default_archive_assess.json
+	$(BIN)/apo-morl assess policy_store/default_archive --seeds 100 --out docs/results/default_archive_assess.json
 
 # The same without retraining: certify the existing runs/default (a run trained before the
 # certification stage; certifying again starts from the race's rows), export, assess.
 certify-default-archive: $(VENV)/.full
 	$(BIN)/apo-morl certify runs/default
 	$(BIN)/apo-morl export runs/default --out policy_store/default_archive
-	$(BIN)/apo-morl assess policy_store/default_archive --seeds 30 --out docs/results/default_archive_assess.json
+	$(BIN)/apo-morl assess policy_store/default_archive --seeds 100 --out docs/results/default_archive_assess.json
 
 # The newest releases pyproject.toml's ranges allow, without the constraints file, in a fresh
 # venv: does the next constraints bump work? Runs the fast tests (no slow, container or browser

@@ -233,7 +233,15 @@ def compare(
 
 def assess(
     archive: Annotated[Path, typer.Argument(help="An exported archive directory (manifest.json + ONNX files).")],
-    seeds: Annotated[int, typer.Option(min=2, max=100, help="Fresh seeds (70000 ..) per entry.")] = 30,
+    seeds: Annotated[
+        int,
+        typer.Option(
+            min=2,
+            max=100,
+            help="Fresh seeds (70000 ..) per entry. At 100 a calibrated 30-episode CI covers the fresh mean "
+            "about 92 % of the time; at 30 only about 84 %.",
+        ),
+    ] = 100,
     workers: Annotated[int, typer.Option(min=1, help="Worker processes.")] = 2,
     out: Annotated[Path | None, typer.Option(help="Write the full result as JSON here.")] = None,
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
