@@ -17,6 +17,7 @@ import mujoco
 import numpy as np
 from numpy.typing import NDArray
 
+from sim_client import kinematics as kin
 from sim_client import layout, specs
 from sim_client import person as person_mod
 from sim_client.config import SCENE_XML, CellConfig
@@ -50,6 +51,13 @@ OBJECT_CONTYPE: Final = 1
 OBJECT_CONAFFINITY: Final = 1 | 2 | 4 | 8 | 32
 #: Quiet time after which a collision monitor firing again counts as a new event, s.
 COLLISION_GAP: Final = 0.25
+#: A move's planned path is checked against its floor only while the TCP is this
+#: close (m) above it, at this many points.
+OVERSHOOT_WATCH: Final = 0.12
+OVERSHOOT_SAMPLES: Final = 8
+RISE_SPEED: Final = 0.1  # m/s
+#: How far (m) past the belt's edge the open fingers reach from the TCP.
+FLOOR_REACH: Final = 0.05
 PARTS_STATES: Final = ("queued", "belt", "held", "free", "placed", "misrouted", "dropped", "missed")
 
 
@@ -216,6 +224,7 @@ class Cell:
         self.safety_radius = 3.0
         self._override = True
         self._belt_held = False
+        self.floor_brakes = 0  # moves braked at the full acceleration to keep above their floor
         mujoco.mj_forward(m, d)
 
     def set_weights(self, weights: Vec) -> None:
@@ -357,6 +366,14 @@ class Cell:
             self.interp.plan_velocity(cmd.qd_target, speed, accel_scale)
         else:
             self.interp.plan(cmd.q_target, cmd.qd_target, speed, cmd.min_duration, accel_scale)
+            if cmd.floor is not None and self._overshoots(cmd.floor):
+                # A joint move re-targeted low over the belt while the arm comes down
+                # (another part chosen, a job given up) can sweep the finger tips below
+                # its target, into the belt or a part (seeds 20 014 and 20 036: 7 cm
+                # down). Rise straight up instead, braking at the arm's full acceleration
+                # as a protective stop does, until the move's path clears its floor.
+                self.interp.plan_velocity(self._rise_velocity(), speed, np.ones(6))
+                self.floor_brakes += 1
             if override and scale < 1.0:
                 self.interp.cap_rate(settings.speed * scale * specs.JOINT_SPEED_LIMIT, cfg.ctrl_dt)
             else:
@@ -411,6 +428,25 @@ class Cell:
             d.mocap_pos[self._person_mocap] = (*person_mod.Person.PARKED, 0.0)
         else:
             d.mocap_pos[self._person_mocap] = (pos[0], pos[1], 0.0)
+
+    def _overshoots(self, floor: float) -> bool:
+        """Whether the planned move takes the TCP, over the belt, below `floor` and below where it is now."""
+        z_now = float(self.data.site_xpos[self._tcp][2] - self._base_z)
+        if z_now > floor + OVERSHOOT_WATCH or self.interp.remaining <= 0.0:
+            return False
+        below = min(floor, z_now) - 0.002
+        for q in self.interp.path_positions(OVERSHOOT_SAMPLES):
+            x, y, z = kin.forward(q)[:3, 3]
+            over_belt = abs(x - specs.BELT_X) < specs.BELT_HALF_WIDTH + FLOOR_REACH
+            if over_belt and specs.BELT_Y_START < y < specs.BELT_Y_END and z < below:
+                return True
+        return False
+
+    def _rise_velocity(self) -> NDArray[np.float64]:
+        """Joint velocity that moves the TCP straight up at RISE_SPEED without turning it."""
+        twist = np.array([0.0, 0.0, RISE_SPEED, 0.0, 0.0, 0.0])
+        qd: NDArray[np.float64] = np.linalg.lstsq(kin.jacobian(self.interp.pos), twist, rcond=None)[0]
+        return qd
 
     def _update_belt(self, set_point: float) -> None:
         cfg = self.cfg

@@ -82,6 +82,10 @@ YAW_REPLAN: Final = math.radians(5.0)
 #: ... or when the part got this far from the jaws (m): re-planning the approach
 #: catches up faster than the tracking servo chasing it at hover height.
 OFF_REPLAN: Final = 0.08
+#: Finger tips at least this far (m) above the parts a move to the ready pose or to a
+#: hover point passes, when it overshoots from motion (Cell.step brakes it harder).
+#: The smallest clearance a policy can set is 35 mm, so no planned target is below it.
+FLOOR_GAP: Final = 0.01
 
 
 @dataclass
@@ -131,6 +135,7 @@ class Command:
     velocity_mode: bool = False  # track qd_target with a velocity-interface trajectory
     min_duration: float = 0.0  # arrive no earlier than this (meeting a moving part)
     settings: Settings | None = None  # the set points in force this tick (some are held; see tick)
+    floor: float | None = None  # a move's TCP height (m) it must not overshoot below (see Cell.step)
 
 
 @dataclass
@@ -381,7 +386,9 @@ class PickPlaceController:
         return Command(s.q_setpoint.copy(), np.zeros(6), self.jaw_target, CLOSE_SPEED, self.phase, brake)
 
     def _goto(self, q: Vec, s: Sensed) -> Command:
-        return Command(q, np.zeros(6), self.jaw_target, OPEN_SPEED, self.phase)
+        # On the way back to the ready pose the finger tips stay above every part on the belt.
+        tallest = max((float(t.dims[2]) for t in s.tracks.values()), default=0.0)
+        return Command(q, np.zeros(6), self.jaw_target, OPEN_SPEED, self.phase, floor=self.hover_z(tallest, FLOOR_GAP))
 
     def _meeting_time(
         self, pos: Vec, yaw: float, vy: float, speed: Vec, interp: JointInterpolator, q_ref: Vec
@@ -476,8 +483,8 @@ class PickPlaceController:
         else:
             q, qd = self._descend_target(s, cfg, x, y, gz)
         if y > Y_PICK_MAX + 0.02:
-            # It ran out of the pick window: let it go.
-            return self._abort(s)
+            # It ran out of the pick window: let it go, from above it if the fingers are down.
+            return self._abort(s) if self.phase == "approach" else self._rise_and_abort(s, cfg)
         err_xy = float(np.hypot(s.tcp_pos[0] - x, s.tcp_pos[1] - y))
         err_z = abs(float(s.tcp_pos[2]) - z)
         if self.phase == "approach":
@@ -493,7 +500,9 @@ class PickPlaceController:
             if aborted is not None:
                 return aborted
         rate = CLOSE_SPEED if self.phase == "grasp" else OPEN_SPEED
-        return Command(q, qd, self.jaw_target, rate, self.phase, velocity_mode=velocity_mode)
+        # The approach to the hover point keeps the finger tips above the part it goes to.
+        floor = None if velocity_mode else self.hover_z(job.dims[2], FLOOR_GAP)
+        return Command(q, qd, self.jaw_target, rate, self.phase, velocity_mode=velocity_mode, floor=floor)
 
     def _must_replan(self, job: _Job, tr: Track, s: Sensed, x: float, y: float) -> bool:
         """Whether the part turned away from the jaws' yaw, or got far from them, during the descent."""
@@ -501,6 +510,17 @@ class PickPlaceController:
         drift = (job.yaw - math.pi / 2 - tr.yaw + period / 2) % period - period / 2
         off = float(np.hypot(s.tcp_pos[0] - x, s.tcp_pos[1] - y))
         return abs(drift) > YAW_REPLAN or off > OFF_REPLAN
+
+    def _rise_and_abort(self, s: Sensed, cfg: Settings) -> Command:
+        """Give up a pick with the fingers down beside the part: open fully, rise clear, then abort.
+
+        Aborting in place let the next job set its own jaw width at once: closing to a
+        narrower part's width around the cube still between the fingers lifted the cube,
+        carried it to the next part and pressed it into that one (seed 20 028).
+        """
+        self.jaw_target = OPEN_WIDTH
+        self.phase = "descend"  # the retreat runs in the descent's branch of _pick
+        return self._retreat(s, cfg)
 
     def _retreat(self, s: Sensed, cfg: Settings) -> Command:
         """Rise straight up to the hover height with the jaws as they are, then give the job up."""
@@ -581,7 +601,7 @@ class PickPlaceController:
             # The jaws stalled on the part's edges (it turned under them): give up this
             # attempt; the part stays on the belt and is taken afresh, yaw and all.
             ev.grasp_failed = job.part
-            return self._abort(s)
+            return self._rise_and_abort(s, cfg)
         if s.jaw_opening < max(width - 0.008, 0.004):
             ev.grasp_failed = job.part
             self.jaw_target = min(specs.JAW_STROKE, width + JAW_MARGIN)

@@ -8,6 +8,7 @@ import pytest
 from sim_client.controller import (
     GRASP_TIMEOUT,
     OPEN_WIDTH,
+    Y_PICK_MAX,
     PickPlaceController,
     Sensed,
     Settings,
@@ -71,18 +72,41 @@ def test_a_target_out_of_reach_during_the_grasp_opens_the_jaws() -> None:
     assert ctl.jaw_target == OPEN_WIDTH and cmd.jaw_target == OPEN_WIDTH
 
 
-def test_a_stalled_grasp_gives_up_and_opens() -> None:
+def test_a_stalled_grasp_opens_rises_clear_of_the_part_then_gives_up() -> None:
     ctl = _grasping()
     tracks = {3: _track(0.56, -0.3)}
     interp = JointInterpolator()
     interp.reset(ctl.q_ready)
     ticks = 0
     while ctl.phase == "grasp":
-        _, ev = ctl.tick(_sensed(ctl, tracks), _settings(), interp, stop=False)
+        cmd, ev = ctl.tick(_sensed(ctl, tracks), _settings(), interp, stop=False)
         ticks += 1
         assert ticks * DT <= GRASP_TIMEOUT + 2 * DT
     assert ev.grasp_failed == 3
-    assert ctl.jaw_target == OPEN_WIDTH
+    # Fingers still down beside the part (TCP at 25 mm): open fully and go straight up
+    # before the job is dropped, so the next job cannot close the jaws around this part.
+    assert ctl.jaw_target == OPEN_WIDTH and cmd.jaw_target == OPEN_WIDTH
+    assert ctl.job is not None and ctl.job.retreat and cmd.velocity_mode
+    hover = ctl.hover_z(CUBE[2], _settings().clearance)
+    low = _sensed(ctl, tracks)
+    ctl.tick(low, _settings(), interp, stop=False)
+    assert ctl.job is not None, "gave the job up with the fingers still low"
+    high = _sensed(ctl, tracks)
+    high.tcp_pos = np.array([0.56, -0.3, hover])
+    cmd, _ = ctl.tick(high, _settings(), interp, stop=False)
+    assert ctl.job is None and ctl.phase == "idle" and cmd.jaw_target == OPEN_WIDTH
+
+
+def test_a_part_that_runs_out_of_the_window_under_the_fingers_is_left_from_above() -> None:
+    ctl = _grasping()
+    ctl.phase = "descend"
+    ctl.jaw_target = 0.065
+    y = Y_PICK_MAX + 0.03  # past the end of the pick window, under the jaws
+    sensed = _sensed(ctl, {3: _track(0.56, y)})
+    sensed.tcp_pos = np.array([0.56, y, 0.05])
+    cmd, _ = ctl.tick(sensed, _settings(), JointInterpolator(), stop=False)
+    assert ctl.job is not None and ctl.job.retreat and cmd.velocity_mode
+    assert cmd.jaw_target == OPEN_WIDTH
 
 
 def test_per_part_set_points_are_held_for_the_whole_job() -> None:
