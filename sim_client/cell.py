@@ -10,6 +10,7 @@ it is on the belt.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, Final
 
@@ -21,7 +22,7 @@ from sim_client import kinematics as kin
 from sim_client import layout, specs
 from sim_client import person as person_mod
 from sim_client.config import SCENE_XML, CellConfig
-from sim_client.controller import Command, PickPlaceController, Sensed, Settings
+from sim_client.controller import Command, Obstacle, PickPlaceController, Sensed, Settings
 from sim_client.kpis import KpiAccumulator
 from sim_client.motion import ACCEL_LIMIT, JERK_LIMIT, JointInterpolator
 from sim_client.perception import Camera, Track, visible_pose
@@ -366,7 +367,7 @@ class Cell:
             self.interp.plan_velocity(cmd.qd_target, speed, accel_scale)
         else:
             self.interp.plan(cmd.q_target, cmd.qd_target, speed, cmd.min_duration, accel_scale)
-            if cmd.floor is not None and self._overshoots(cmd.floor):
+            if cmd.floor is not None and self._overshoots(cmd.floor, cmd.keep_above):
                 # A joint move re-targeted low over the belt while the arm comes down
                 # (another part chosen, a job given up) can sweep the finger tips below
                 # its target, into the belt or a part (seeds 20 014 and 20 036: 7 cm
@@ -429,16 +430,34 @@ class Cell:
         else:
             d.mocap_pos[self._person_mocap] = (pos[0], pos[1], 0.0)
 
-    def _overshoots(self, floor: float) -> bool:
-        """Whether the planned move takes the TCP, over the belt, below `floor` and below where it is now."""
+    def _overshoots(self, floor: float, parts: Sequence[Obstacle] = ()) -> bool:
+        """Whether the planned move takes the TCP below where it is now and below a floor.
+
+        The floors: `floor` anywhere over the belt, and each part's own over that part.
+
+        A part whose floor the move's own end point is under (the controller's
+        choice, say a hover point beside a tall neighbour) is left out: rising
+        would never clear it.
+        """
         z_now = float(self.data.site_xpos[self._tcp][2] - self._base_z)
-        if z_now > floor + OVERSHOOT_WATCH or self.interp.remaining <= 0.0:
+        highest = max([floor, *(o.z_min for o in parts)])
+        if z_now > highest + OVERSHOOT_WATCH or self.interp.remaining <= 0.0:
             return False
+        times, path = self.interp.path_points(OVERSHOOT_SAMPLES)
+        points = [kin.forward(q)[:3, 3] for q in path]
+
+        def under(o: Obstacle, t: float, p: NDArray[np.float64]) -> bool:
+            near = math.hypot(float(p[0]) - o.x, float(p[1]) - (o.y + o.vy * t)) < o.radius
+            return near and float(p[2]) < o.z_min - 0.002
+
+        t_end, end = float(times[-1]), points[-1]
+        watched = [o for o in parts if not under(o, t_end, end)]
         below = min(floor, z_now) - 0.002
-        for q in self.interp.path_positions(OVERSHOOT_SAMPLES):
-            x, y, z = kin.forward(q)[:3, 3]
+        for t, (x, y, z) in zip(times.tolist(), points, strict=True):
             over_belt = abs(x - specs.BELT_X) < specs.BELT_HALF_WIDTH + FLOOR_REACH
             if over_belt and specs.BELT_Y_START < y < specs.BELT_Y_END and z < below:
+                return True
+            if z < z_now - 0.002 and any(under(o, t, np.array([x, y, z])) for o in watched):
                 return True
         return False
 

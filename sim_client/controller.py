@@ -86,6 +86,12 @@ OFF_REPLAN: Final = 0.08
 #: hover point passes, when it overshoots from motion (Cell.step brakes it harder).
 #: The smallest clearance a policy can set is 35 mm, so no planned target is below it.
 FLOOR_GAP: Final = 0.01
+#: Cost that puts last a jaw yaw whose wrist would run out of range during the pick,
+#: and the points along the pick at which that is checked (see _wrist_runs_out).
+WRIST_RUNS_OUT: Final = 100.0
+#: How far (m) the open fingers reach past half the jaw opening, from the TCP.
+FINGER_REACH: Final = 0.026
+WRIST_CHECKS: Final = 4
 
 
 @dataclass
@@ -121,6 +127,17 @@ class Sensed:
     tracks: dict[int, Track]
 
 
+@dataclass(frozen=True)
+class Obstacle:
+    """A tracked part that a joint move's finger tips must pass above (see Cell._overshoots)."""
+
+    x: float
+    y: float  # now; it rides the belt at vy
+    vy: float
+    radius: float  # TCP to part centre, in plan, within which the open fingers are over it, m
+    z_min: float  # lowest TCP height over it, m
+
+
 @dataclass
 class Command:
     """Joint target and jaw command for the interpolator and the jaw servo."""
@@ -136,6 +153,7 @@ class Command:
     min_duration: float = 0.0  # arrive no earlier than this (meeting a moving part)
     settings: Settings | None = None  # the set points in force this tick (some are held; see tick)
     floor: float | None = None  # a move's TCP height (m) it must not overshoot below (see Cell.step)
+    keep_above: tuple[Obstacle, ...] = ()  # parts on the belt a move's finger tips must pass above
 
 
 @dataclass
@@ -210,8 +228,12 @@ class PickPlaceController:
             raise ValueError(f"pose out of reach: {pos}")
         return q
 
-    def _tool_yaw(self, part_yaw: float, period: float, q_ref: Vec, pos: Vec) -> float:
-        """Jaw axis across the part's width, choosing the symmetric twin that turns the wrist least."""
+    def _tool_yaw(self, part_yaw: float, period: float, q_ref: Vec, pos: Vec, track_to: float | None = None) -> float:
+        """Jaw axis across the part's width, choosing the symmetric twin that turns the wrist least.
+
+        With `track_to`, a twin whose wrist would run out of its range while the jaws
+        follow the part down the belt to y = track_to comes last (`_wrist_runs_out`).
+        """
         base = part_yaw + math.pi / 2
         best, best_cost = base, math.inf
         for k in range(round(2 * math.pi / period)):
@@ -220,9 +242,31 @@ class PickPlaceController:
             if q is None:
                 continue
             cost = abs(q[5] - q_ref[5]) + 0.1 * float(np.sum(np.abs(q[:5] - q_ref[:5])))
+            if track_to is not None and self._wrist_runs_out(q, pos, yaw, track_to):
+                cost += WRIST_RUNS_OUT
             if cost < best_cost:
                 best, best_cost = yaw, cost
         return best
+
+    def _wrist_runs_out(self, q: Vec, pos: Vec, yaw: float, track_to: float) -> bool:
+        """Whether tracking a part from pos to y = track_to at this yaw takes a joint past its range.
+
+        Following the belt turns the base, and the last wrist joint turns with it to
+        hold the jaws' yaw. Started near the end of its +-2 pi range, it reached the
+        end in mid-descent, and the nearest solution inside the range was a full turn
+        away: the wrist spun back, the time-synchronised joints all lagged, and the
+        fingers went 10 mm below the grasp height into the belt (seed 70 080), or a
+        pad swung into the part (seed 70 072).
+        """
+        q_prev = q
+        for y in np.linspace(pos[1], max(pos[1], track_to), WRIST_CHECKS)[1:]:
+            nxt = kin.inverse(
+                kin.tool_down_pose(np.array([pos[0], y, pos[2]]), yaw), q_prev, branch=self.branch, limits=JOINT_WINDOW
+            )
+            if nxt is None or float(np.max(np.abs(nxt - q_prev))) > 1.0:
+                return True
+            q_prev = nxt
+        return False
 
     def _track_target(self, pos: Vec, yaw: float, vy: float, q_ref: Vec, vz: float = 0.0) -> tuple[Vec, Vec]:
         """Joint target for a pose moving at (0, vy, vz), and its joint velocity."""
@@ -388,7 +432,27 @@ class PickPlaceController:
     def _goto(self, q: Vec, s: Sensed) -> Command:
         # On the way back to the ready pose the finger tips stay above every part on the belt.
         tallest = max((float(t.dims[2]) for t in s.tracks.values()), default=0.0)
-        return Command(q, np.zeros(6), self.jaw_target, OPEN_SPEED, self.phase, floor=self.hover_z(tallest, FLOOR_GAP))
+        floor = self.hover_z(tallest, FLOOR_GAP)
+        below = self._parts_below(s)
+        return Command(q, np.zeros(6), self.jaw_target, OPEN_SPEED, self.phase, floor=floor, keep_above=below)
+
+    def _parts_below(self, s: Sensed) -> tuple[Obstacle, ...]:
+        """The tracked parts a joint move must pass above, finger tips FLOOR_GAP over their tops.
+
+        A joint move bends in Cartesian space: leaving a cube it had hovered over
+        for a part further on, the arm sagged 15-25 mm on its way and the open fingers
+        pressed the cube into the belt (seeds 70 068, 70 076, 70 080). The floor of the
+        part a move goes to does not cover the parts it passes.
+        """
+        reach = 0.5 * max(self.jaw_target, s.jaw_opening) + FINGER_REACH
+        out = []
+        for tr in s.tracks.values():
+            if tr.n < MIN_TRACK_SAMPLES:
+                continue
+            x, y = tr.position(s.belt_travel)
+            half = 0.5 * math.hypot(float(tr.dims[0]), float(tr.dims[1]))
+            out.append(Obstacle(x, y, s.belt_speed, half + reach, self.hover_z(float(tr.dims[2]), FLOOR_GAP)))
+        return tuple(out)
 
     def _meeting_time(
         self, pos: Vec, yaw: float, vy: float, speed: Vec, interp: JointInterpolator, q_ref: Vec
@@ -455,7 +519,7 @@ class PickPlaceController:
         period = specs.OBJECT_TYPES[classify(dims)].symmetry
         x, y = tr.position(s.belt_travel)
         hover = np.array([x, max(y, Y_PICK_MIN), self.hover_z(dims[2], cfg.clearance)])
-        yaw = self._tool_yaw(tr.yaw, period, s.q_setpoint, hover)
+        yaw = self._tool_yaw(tr.yaw, period, s.q_setpoint, hover, track_to=Y_PICK_MAX + 0.02)
         self.job = _Job(part, yaw, dims.copy(), s.t, settings=replace(cfg))
         self.jaw_target = min(specs.JAW_STROKE, min(dims[0], dims[1]) + JAW_MARGIN)
         self.phase = "approach"
@@ -501,8 +565,10 @@ class PickPlaceController:
                 return aborted
         rate = CLOSE_SPEED if self.phase == "grasp" else OPEN_SPEED
         # The approach to the hover point keeps the finger tips above the part it goes to.
-        floor = None if velocity_mode else self.hover_z(job.dims[2], FLOOR_GAP)
-        return Command(q, qd, self.jaw_target, rate, self.phase, velocity_mode=velocity_mode, floor=floor)
+        if velocity_mode:
+            return Command(q, qd, self.jaw_target, rate, self.phase, velocity_mode=True)
+        floor = self.hover_z(job.dims[2], FLOOR_GAP)
+        return Command(q, qd, self.jaw_target, rate, self.phase, floor=floor, keep_above=self._parts_below(s))
 
     def _must_replan(self, job: _Job, tr: Track, s: Sensed, x: float, y: float) -> bool:
         """Whether the part turned away from the jaws' yaw, or got far from them, during the descent."""

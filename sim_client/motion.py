@@ -100,13 +100,17 @@ class JointInterpolator:
         finally:
             self._inp.control_interface = ruckig.ControlInterface.Position
 
-    def path_positions(self, n: int) -> NDArray[np.float64]:
-        """Joint positions at n evenly spaced points of the committed trajectory, its end included."""
+    def path_points(self, n: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """n evenly spaced points of the committed trajectory, its end included.
+
+        Returns their real times from now (at the present override) and the joint positions.
+        """
         traj = self._traj
         if self._holding or traj.duration <= 0.0:
-            return np.tile(self.pos, (n, 1))
+            return np.zeros(n), np.tile(self.pos, (n, 1))
         at = traj.at_time
-        return np.array([at(t)[0] for t in np.linspace(traj.duration / n, traj.duration, n).tolist()])
+        times = np.linspace(traj.duration / n, traj.duration, n)
+        return times / max(self.rate, MIN_RATE), np.array([at(t)[0] for t in times.tolist()])
 
     def duration(self, target_pos: Vec, target_vel: Vec, speed: Vec) -> float:
         """Real time the trajectory to this target would take, without committing to it."""

@@ -51,7 +51,6 @@ Progress = Callable[[int, int], None]
 Unit = tuple[int, int | None]
 
 SCRIPTED_LABEL = "scripted"
-ESTIMATE_EPISODES = CERTIFICATION_ESTIMATE
 
 
 @dataclass
@@ -85,7 +84,7 @@ def certify_rows(
     run: Runner,
     scripted: tuple[int, PolicySpec],
     seeds: Sequence[int] = CERTIFICATION_SEEDS,
-    estimate: int = ESTIMATE_EPISODES,
+    estimate: int = CERTIFICATION_ESTIMATE,
     progress: Progress | None = None,
 ) -> Certification:
     """Certify the race's archive rows (RacingArchive.to_dict()) on held-out `seeds`.
@@ -240,7 +239,7 @@ def certify_run(
     run_dir: Path,
     workers: int = 2,
     seeds: Sequence[int] = CERTIFICATION_SEEDS,
-    estimate: int = ESTIMATE_EPISODES,
+    estimate: int = CERTIFICATION_ESTIMATE,
     progress: Progress | None = None,
 ) -> dict[str, Any]:
     """Certify a finished APO-MORL run directory in place; returns the report.

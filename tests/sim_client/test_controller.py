@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
+from sim_client import kinematics as kin
 from sim_client.controller import (
     GRASP_TIMEOUT,
+    JOINT_WINDOW,
     OPEN_WIDTH,
     Y_PICK_MAX,
     PickPlaceController,
@@ -126,3 +130,34 @@ def test_the_speed_is_held_through_a_phase_and_follows_the_policy_at_the_next() 
     np.testing.assert_allclose(later, first)
     ctl.phase = "lower"
     np.testing.assert_allclose(ctl.in_force(_settings(speed=1.0)).speed, 1.0)
+
+
+def test_the_jaw_yaw_chosen_for_a_pick_leaves_the_wrist_room_to_follow_the_part() -> None:
+    # The last wrist joint near the top of its +-2 pi range (a day of picks can leave it
+    # there): the twin that turns it least would run out of range while the jaws follow
+    # the part down the belt, and the nearest solution inside the range is a full turn away.
+    ctl = PickPlaceController(DT)
+    q_ref = ctl.q_ready.copy()
+    q_ref[5] = 6.1
+    hover = np.array([0.56, -0.1, 0.08])
+    end = Y_PICK_MAX + 0.02
+
+    def wrist_along_the_belt(yaw: float) -> list[float]:
+        q = kin.inverse(kin.tool_down_pose(hover, yaw), q_ref, branch=ctl.branch, limits=JOINT_WINDOW)
+        assert q is not None
+        out = []
+        for y in np.linspace(hover[1], end, 12):
+            q = kin.inverse(
+                kin.tool_down_pose(np.array([hover[0], y, hover[2]]), yaw), q, branch=ctl.branch, limits=JOINT_WINDOW
+            )
+            assert q is not None
+            out.append(float(q[5]))
+        return out
+
+    least_turn = ctl._tool_yaw(0.0, math.pi, q_ref, hover)
+    chosen = ctl._tool_yaw(0.0, math.pi, q_ref, hover, track_to=end)
+    assert max(np.abs(np.diff(wrist_along_the_belt(least_turn)))) > math.pi  # the wrist would spin a full turn
+    steps = np.abs(np.diff(wrist_along_the_belt(chosen)))
+    assert max(steps) < 0.3, steps
+    # The same jaw axis across the part: the twins are half a turn apart.
+    assert abs(math.remainder(chosen - least_turn, math.pi)) < 1e-9

@@ -1,9 +1,10 @@
-"""Collisions traced from the default archive's certification, each fixed in the controller.
+"""Collisions traced from the default archive's certification and assessment, each fixed in the controller.
 
 Set points 7 and 8 of the default run collided on held-out seeds and were removed from
-the archive (training/certify.py). Traced with `apo-morl sim sweep`-style episodes, each
-collision had a cause in the controller, not in the set point; these episodes replay
-them (docs/sim.md, "Recovering from a failed pick").
+the archive (training/certify.py); set points 2 and 13 collided on the assessment's
+fresh seeds. Traced with `apo-morl sim sweep`-style episodes, each collision had a cause
+in the controller, not in the set point; these episodes replay them (docs/sim.md,
+"Recovering from a failed pick", "Passing over parts", "The wrist's range").
 """
 
 from __future__ import annotations
@@ -19,6 +20,9 @@ from sim_client.sweep import _Constant
 #: The default run's constant set points 7 (slowest arm) and 8 (fast arm, weakest grip).
 SLOW = (-1.0, -0.8886, -0.2747, -1.0, -0.9546)
 FAST_WEAK = (0.8133, -0.9954, -0.0611, -1.0, -1.0)
+#: Set points 2 (the fastest arm) and 13 of the default run.
+FASTEST = (1.0, -0.8249, 0.0455, -0.9995, -0.8885)
+MIDDLE = (-0.0930, -0.7740, 0.2191, -1.0, -1.0)
 
 
 def _episode(action: tuple[float, ...], seed: int) -> Cell:
@@ -50,11 +54,51 @@ def test_a_move_retargeted_low_over_the_belt_rises_instead_of_sweeping_into_it(
     assert cell.kpi.collisions == 0, dict(cell.kpi.collision_kinds)
 
 
-def test_a_given_up_grasp_does_not_carry_the_part_to_the_next_one() -> None:
-    # The grasp of a cube stalled; the job was dropped with the fingers still around it,
-    # and the next job (a 30 mm prism) closed the jaws to 45 mm: the cube went along and
-    # was pressed into the prism. Now the jaws open fully and rise clear first.
-    cell = _episode(FAST_WEAK, 20028)
-    assert cell.kpi.grasp_failures > 0, "no grasp stalls any more: this test needs another seed"
+@pytest.mark.parametrize(
+    ("action", "seed"),
+    [
+        # The arm hovered over a cube it then could not take in time and left it for
+        # another part; the joint move sagged 25-35 mm on its way, still over the cube
+        # riding along under it, and the open fingers pressed it into the belt (83 N,
+        # 98 N, 68 N).
+        pytest.param(FASTEST, 70068, id="set-point-2-seed-70068"),
+        pytest.param(MIDDLE, 70076, id="set-point-13-seed-70076"),
+        pytest.param(MIDDLE, 70080, id="set-point-13-seed-70080"),
+    ],
+)
+def test_a_move_passes_above_the_parts_under_its_path(action: tuple[float, ...], seed: int) -> None:
+    cell = _episode(action, seed)
+    assert cell.floor_brakes > 0, "no move dips towards a part any more: this test needs another seed"
+    assert cell.kpi.collisions == 0, dict(cell.kpi.collision_kinds)
+
+
+@pytest.mark.parametrize(
+    ("action", "seed"),
+    [
+        # The wrist's last joint reached the end of its range while the jaws followed the
+        # part down the belt: the set point spun it back a full turn in mid-descent and
+        # the fingers went 10 mm below the grasp height into the belt (seed 70 080), or a
+        # pad swung into the part (seed 70 072).
+        pytest.param(FASTEST, 70080, id="set-point-2-seed-70080"),
+        pytest.param(MIDDLE, 70072, id="set-point-13-seed-70072"),
+        # The same spin made the grasp of a cube stall (the jaws closed while the wrist
+        # still turned), and the given-up grasp carried the cube to the next part. The
+        # rise before giving a grasp up is tested on its own in test_controller.py.
+        pytest.param(FAST_WEAK, 20028, id="set-point-8-seed-20028"),
+    ],
+)
+def test_the_wrist_keeps_within_its_range_while_following_a_part(action: tuple[float, ...], seed: int) -> None:
+    cell = Cell(CellConfig())
+    runner = DeployedPolicy(cell)
+    policy = _Constant(np.array(action, dtype=np.float32))
+    runner.reset(seed)
+    worst = 0.0  # the largest wrist turn between set point and target while tracking a part
+    while True:
+        result = runner.tick(policy).result
+        if cell.controller.phase in ("descend", "grasp"):
+            worst = max(worst, abs(float(cell._last_cmd.q_target[5] - cell.interp.pos[5])))
+        if result.terminated or result.truncated:
+            break
+    assert worst < 0.5, f"the wrist's target was {worst:.2f} rad from its set point during a pick"
     assert cell.kpi.collisions == 0, dict(cell.kpi.collision_kinds)
     assert cell.kpi.placed_ok == 12

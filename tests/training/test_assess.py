@@ -9,6 +9,7 @@ import numpy as np
 from sim_client.layout import OBJECTIVES, OBSERVATION
 from tests.service.conftest import make_archive
 from training.assess import SCRIPTED, assess, calibration_share, format_report, weight_blind
+from training.seeds import CALIBRATION_SEEDS
 
 
 def test_calibration_counts_fresh_means_inside_the_stored_interval() -> None:
@@ -20,7 +21,7 @@ def test_calibration_counts_fresh_means_inside_the_stored_interval() -> None:
 
 def test_assess_runs_every_entry_and_the_scripted_set_point(tmp_path: Path) -> None:
     archive = make_archive(tmp_path / "a", 2)
-    r = assess(archive, seeds=(70_000, 70_001), workers=1)
+    r = assess(archive, seeds=CALIBRATION_SEEDS[:2], workers=1)
     assert r["entries"] == 2
     assert 2 <= r["distinct_policies"] <= 3  # the scripted set point and one run per distinct entry
     assert set(r["collisions"]) == {SCRIPTED, "p000", "p001"}
