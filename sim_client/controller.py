@@ -12,6 +12,7 @@ tracks; the cell keeps the ground truth for the KPIs.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from typing import Final
 
@@ -92,6 +93,12 @@ WRIST_RUNS_OUT: Final = 100.0
 #: How far (m) the open fingers reach past half the jaw opening, from the TCP.
 FINGER_REACH: Final = 0.026
 WRIST_CHECKS: Final = 4
+#: Cost that puts last a jaw yaw whose open fingers would come down on a neighbouring
+#: part, and a finger's half-width across the jaw axis (ur5_rg2.xml) with the margin
+#: a neighbour's footprint is grown by (see _fingers_land_on).
+FINGERS_ON_PART: Final = 100.0
+FINGER_HALF_WIDTH: Final = 0.01375
+NEIGHBOUR_MARGIN: Final = 0.005
 
 
 @dataclass
@@ -196,6 +203,51 @@ def _min_jerk(z0: float, z1: float, tau: float, duration: float) -> tuple[float,
     return z0 + (z1 - z0) * shape, (z1 - z0) * rate
 
 
+def _rects_overlap(a: Vec, a_axis: Vec, a_half: Vec, b: Vec, b_axis: Vec, b_half: Vec) -> bool:
+    """Whether two rectangles in the plane overlap (separating axes): centre, unit axis, half sizes."""
+    a_perp, b_perp = np.array([-a_axis[1], a_axis[0]]), np.array([-b_axis[1], b_axis[0]])
+    d = b - a
+    for axis in (a_axis, a_perp, b_axis, b_perp):
+        ra = a_half[0] * abs(float(a_axis @ axis)) + a_half[1] * abs(float(a_perp @ axis))
+        rb = b_half[0] * abs(float(b_axis @ axis)) + b_half[1] * abs(float(b_perp @ axis))
+        if abs(float(d @ axis)) > ra + rb:
+            return False
+    return True
+
+
+def _fingers_land_on(centre: Vec, yaw: float, jaw: float, others: Sequence[Footprint]) -> bool:
+    """Whether a finger, open to `jaw` around a part at `centre` with the jaw axis at `yaw`, overlaps a neighbour.
+
+    The parts ride the belt together, so where they lie relative to each other when
+    the pick is planned is where they lie when the fingers come down. Parts further
+    than CROWDED apart can still be in the way: the fingers of a cube's grasp with
+    the jaws along the belt came down on the end of a 150 mm prism lying 10 cm
+    behind it and pressed it into the belt with 57 N (seed 71 012).
+    """
+    u = np.array([math.cos(yaw), math.sin(yaw)])
+    half = np.array([0.5 * FINGER_REACH, FINGER_HALF_WIDTH])
+    for side in (-1.0, 1.0):
+        finger = centre + side * (0.5 * jaw + 0.5 * FINGER_REACH) * u
+        for o in others:
+            axis = np.array([math.cos(o.yaw), math.sin(o.yaw)])
+            if _rects_overlap(finger, u, half, o.centre, axis, o.half + NEIGHBOUR_MARGIN):
+                return True
+    return False
+
+
+@dataclass(frozen=True)
+class Footprint:
+    """A tracked part's outline on the belt: centre (x, y), yaw of its first axis, half sizes along both."""
+
+    centre: Vec
+    yaw: float
+    half: Vec
+
+    @classmethod
+    def of(cls, tr: Track, travel: float) -> Footprint:
+        return cls(np.array(tr.position(travel)), tr.yaw, 0.5 * tr.dims[:2])
+
+
 class PickPlaceController:
     """State machine: idle, approach, descend, grasp, lift, transport, lower, release, retreat."""
 
@@ -228,11 +280,21 @@ class PickPlaceController:
             raise ValueError(f"pose out of reach: {pos}")
         return q
 
-    def _tool_yaw(self, part_yaw: float, period: float, q_ref: Vec, pos: Vec, track_to: float | None = None) -> float:
+    def _tool_yaw(
+        self,
+        part_yaw: float,
+        period: float,
+        q_ref: Vec,
+        pos: Vec,
+        track_to: float | None = None,
+        fingers: tuple[Vec, float, Sequence[Footprint]] | None = None,
+    ) -> float:
         """Jaw axis across the part's width, choosing the symmetric twin that turns the wrist least.
 
         With `track_to`, a twin whose wrist would run out of its range while the jaws
-        follow the part down the belt to y = track_to comes last (`_wrist_runs_out`).
+        follow the part down the belt to y = track_to comes last (`_wrist_runs_out`);
+        with `fingers` (the part's centre, the jaw opening, its neighbours' tracks), so
+        does one whose open fingers would come down on a neighbour (`_fingers_land_on`).
         """
         base = part_yaw + math.pi / 2
         best, best_cost = base, math.inf
@@ -244,6 +306,8 @@ class PickPlaceController:
             cost = abs(q[5] - q_ref[5]) + 0.1 * float(np.sum(np.abs(q[:5] - q_ref[:5])))
             if track_to is not None and self._wrist_runs_out(q, pos, yaw, track_to):
                 cost += WRIST_RUNS_OUT
+            if fingers is not None and _fingers_land_on(fingers[0], yaw, fingers[1], fingers[2]):
+                cost += FINGERS_ON_PART
             if cost < best_cost:
                 best, best_cost = yaw, cost
         return best
@@ -519,9 +583,12 @@ class PickPlaceController:
         period = specs.OBJECT_TYPES[classify(dims)].symmetry
         x, y = tr.position(s.belt_travel)
         hover = np.array([x, max(y, Y_PICK_MIN), self.hover_z(dims[2], cfg.clearance)])
-        yaw = self._tool_yaw(tr.yaw, period, s.q_setpoint, hover, track_to=Y_PICK_MAX + 0.02)
+        jaw = min(specs.JAW_STROKE, min(dims[0], dims[1]) + JAW_MARGIN)
+        others = [Footprint.of(o, s.belt_travel) for j, o in s.tracks.items() if j != part and o.n >= MIN_TRACK_SAMPLES]
+        centre = np.array([x, y])
+        yaw = self._tool_yaw(tr.yaw, period, s.q_setpoint, hover, Y_PICK_MAX + 0.02, (centre, jaw, others))
         self.job = _Job(part, yaw, dims.copy(), s.t, settings=replace(cfg))
-        self.jaw_target = min(specs.JAW_STROKE, min(dims[0], dims[1]) + JAW_MARGIN)
+        self.jaw_target = jaw
         self.phase = "approach"
         ev.cycle_started = True
         return None

@@ -13,6 +13,7 @@ from sim_client.controller import (
     JOINT_WINDOW,
     OPEN_WIDTH,
     Y_PICK_MAX,
+    Events,
     PickPlaceController,
     Sensed,
     Settings,
@@ -161,3 +162,27 @@ def test_the_jaw_yaw_chosen_for_a_pick_leaves_the_wrist_room_to_follow_the_part(
     assert max(steps) < 0.3, steps
     # The same jaw axis across the part: the twins are half a turn apart.
     assert abs(math.remainder(chosen - least_turn, math.pi)) < 1e-9
+
+
+def test_the_jaws_do_not_open_onto_a_neighbouring_part() -> None:
+    # A cube with a 100 mm prism lying along the belt behind it, their centres further
+    # apart than CROWDED, so the cube may be taken. The jaw yaw that turns the wrist
+    # least closes the jaws along the belt, and its rear finger would come down on the
+    # end of the prism (seed 71 012: 57 N into the belt); its twin a quarter turn away
+    # closes them across the belt.
+    prism = np.array([0.1, 0.03, 0.03])
+
+    def yaw_chosen(neighbour: bool) -> float:
+        ctl = PickPlaceController(DT)
+        tracks = {0: _track(0.6, 0.0)}
+        if neighbour:
+            tr = Track()
+            for _ in range(5):
+                tr.update(0.6, -0.098, math.pi / 2, prism, 0.0)
+            tracks[1] = tr
+        ctl._start_job(_sensed(ctl, tracks), _settings(), Events())
+        assert ctl.job is not None and ctl.job.part == 0  # not too crowded to take
+        return ctl.job.yaw
+
+    assert abs(math.sin(yaw_chosen(neighbour=False))) > 0.99  # alone: the jaws close along the belt (y)
+    assert abs(math.cos(yaw_chosen(neighbour=True))) > 0.99  # beside the prism: across it (x)

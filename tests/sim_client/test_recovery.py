@@ -23,6 +23,8 @@ FAST_WEAK = (0.8133, -0.9954, -0.0611, -1.0, -1.0)
 #: Set points 2 (the fastest arm) and 13 of the default run.
 FASTEST = (1.0, -0.8249, 0.0455, -0.9995, -0.8885)
 MIDDLE = (-0.0930, -0.7740, 0.2191, -1.0, -1.0)
+#: Set point 11 of the default run (the slowest arm, wear first), as its ONNX graph gives it.
+SLOWEST = (-0.9990000128746033, -0.8967347741127014, -0.36679336428642273, -0.9960976839065552, -0.9990000128746033)
 
 
 def _episode(action: tuple[float, ...], seed: int) -> Cell:
@@ -102,3 +104,12 @@ def test_the_wrist_keeps_within_its_range_while_following_a_part(action: tuple[f
     assert worst < 0.5, f"the wrist's target was {worst:.2f} rad from its set point during a pick"
     assert cell.kpi.collisions == 0, dict(cell.kpi.collision_kinds)
     assert cell.kpi.placed_ok == 12
+
+
+def test_the_fingers_do_not_come_down_on_a_neighbouring_part() -> None:
+    # The belt held, a cube at the end of the pick window and a 100 mm prism lying along
+    # the belt 10 cm behind it: the jaws closed along the belt, and the rear finger came
+    # down on the prism's end and pressed it into the belt with 57 N. The jaws now close
+    # across the belt there (test_controller.py has the geometry).
+    cell = _episode(SLOWEST, 71012)
+    assert cell.kpi.collisions == 0, dict(cell.kpi.collision_kinds)
