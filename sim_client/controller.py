@@ -88,11 +88,13 @@ OFF_REPLAN: Final = 0.08
 #: The smallest clearance a policy can set is 35 mm, so no planned target is below it.
 FLOOR_GAP: Final = 0.01
 #: Cost that puts last a jaw yaw whose wrist would run out of range during the pick,
-#: and the points along the pick at which that is checked (see _wrist_runs_out).
+#: the points along the pick at which that is checked, and the joint step (rad) between
+#: two of them that means the IK had to jump to another turn (see _wrist_runs_out).
 WRIST_RUNS_OUT: Final = 100.0
+WRIST_CHECKS: Final = 4
+WRIST_JUMP: Final = 1.0
 #: How far (m) the open fingers reach past half the jaw opening, from the TCP.
 FINGER_REACH: Final = 0.026
-WRIST_CHECKS: Final = 4
 #: Cost that puts last a jaw yaw whose open fingers would come down on a neighbouring
 #: part, and a finger's half-width across the jaw axis (ur5_rg2.xml) with the margin
 #: a neighbour's footprint is grown by (see _fingers_land_on).
@@ -221,7 +223,7 @@ def _fingers_land_on(centre: Vec, yaw: float, jaw: float, others: Sequence[Footp
     The parts ride the belt together, so where they lie relative to each other when
     the pick is planned is where they lie when the fingers come down. Parts further
     than CROWDED apart can still be in the way: the fingers of a cube's grasp with
-    the jaws along the belt came down on the end of a 150 mm prism lying 10 cm
+    the jaws along the belt came down on the end of a 100 mm prism lying 10 cm
     behind it and pressed it into the belt with 57 N (seed 71 012).
     """
     u = np.array([math.cos(yaw), math.sin(yaw)])
@@ -293,7 +295,7 @@ class PickPlaceController:
 
         With `track_to`, a twin whose wrist would run out of its range while the jaws
         follow the part down the belt to y = track_to comes last (`_wrist_runs_out`);
-        with `fingers` (the part's centre, the jaw opening, its neighbours' tracks), so
+        with `fingers` (the part's centre, the jaw opening, its neighbours' footprints), so
         does one whose open fingers would come down on a neighbour (`_fingers_land_on`).
         """
         base = part_yaw + math.pi / 2
@@ -327,7 +329,7 @@ class PickPlaceController:
             nxt = kin.inverse(
                 kin.tool_down_pose(np.array([pos[0], y, pos[2]]), yaw), q_prev, branch=self.branch, limits=JOINT_WINDOW
             )
-            if nxt is None or float(np.max(np.abs(nxt - q_prev))) > 1.0:
+            if nxt is None or float(np.max(np.abs(nxt - q_prev))) > WRIST_JUMP:
                 return True
             q_prev = nxt
         return False
