@@ -274,6 +274,7 @@ class PickPlaceController:
         self._phase_speed: Vec | None = None
         self._speed_phase = ""
         self._scale = 1.0
+        self.lifts_raised = 0  # lifts re-targeted higher for a part that came into view
 
     # --- kinematic helpers -------------------------------------------------------
     def _ik(self, pos: Vec, yaw: float, q_ref: Vec) -> Vec:
@@ -750,14 +751,18 @@ class PickPlaceController:
                 job.station = station_of(pred)
                 job.slot = self.occupancy[job.station]
                 ev.classified = (job.part, pred)
-                # Lift straight up to the transport height, where the part's bottom
-                # clears, by the clearance, the parts still on the belt and those on
-                # any station (the way to a rear table passes over a front one).
-                on_belt = max((float(t.dims[2]) for i, t in s.tracks.items() if i != job.part), default=0.0)
-                obstacle = max(on_belt, *self.station_height.values())
                 job.lift_target = s.tcp_pos + np.array([0.0, 0.5 * s.belt_speed * 0.4, 0.0])
-                job.lift_target[2] = gz + cfg.clearance + obstacle
+                job.lift_target[2] = self._transport_z(s, cfg)
         return None
+
+    def _transport_z(self, s: Sensed, cfg: Settings) -> float:
+        """TCP height at which the held part's bottom clears, by the clearance, the parts
+        on the belt and those on any station (the way to a rear table passes over a front one)."""
+        job = self.job
+        assert job is not None
+        on_belt = max((float(t.dims[2]) for i, t in s.tracks.items() if i != job.part), default=0.0)
+        obstacle = max(on_belt, *self.station_height.values())
+        return self.grasp_z(job.dims[2]) + cfg.clearance + obstacle
 
     def _place(self, s: Sensed, cfg: Settings, ev: Events, remaining: float) -> Command:
         """Lift, transport, lower, release and retreat with the part in the jaws."""
@@ -777,8 +782,15 @@ class PickPlaceController:
         clear = np.array([sx, sy, self.hover_z(job.dims[2], cfg.clearance) + PLACE_GAP])
         rate = CLOSE_SPEED
         if self.phase == "lift":
+            # A part that came into view after the grasp (a slow lift, near a person) rides
+            # the belt under the held one: rise over it too, and finish the rise first.
+            lift_z = self._transport_z(s, cfg)
+            raised = lift_z > float(job.lift_target[2]) + 1e-6
+            if raised:
+                job.lift_target[2] = lift_z
+                self.lifts_raised += 1
             q = self._ik(job.lift_target, job.yaw, s.q_setpoint)
-            if remaining < 1.5 * self.ctrl_dt:
+            if remaining < 1.5 * self.ctrl_dt and not raised:
                 self.phase = "transport"
                 # Set down with the jaws along y whatever the part's symmetry: the slot
                 # rows leave room for the open fingers only in that direction.

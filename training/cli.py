@@ -238,7 +238,7 @@ def assess(
         typer.Option(
             min=2,
             max=100,
-            help="Fresh seeds (72000 ..) per entry. At 100 a calibrated 30-episode CI covers the fresh mean "
+            help="Fresh seeds (73000 ..) per entry. At 100 a calibrated 30-episode CI covers the fresh mean "
             "about 92 % of the time; at 30 only about 84 %.",
         ),
     ] = 100,

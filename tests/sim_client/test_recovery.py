@@ -25,6 +25,8 @@ FASTEST = (1.0, -0.8249, 0.0455, -0.9995, -0.8885)
 MIDDLE = (-0.0930, -0.7740, 0.2191, -1.0, -1.0)
 #: Set point 11 of the default run (the slowest arm, wear first), as its ONNX graph gives it.
 SLOWEST = (-0.9990000128746033, -0.8967347741127014, -0.36679336428642273, -0.9960976839065552, -0.9990000128746033)
+#: Set point 6 of the default run (slow arm, precision and wear first), as its ONNX graph gives it.
+SLOW_PRECISE = (-0.9990000128746033, -0.6037798523902893, -0.18455281853675842, -0.9990000128746033, -0.854904294013977)
 
 
 def _episode(action: tuple[float, ...], seed: int) -> Cell:
@@ -113,3 +115,14 @@ def test_the_fingers_do_not_come_down_on_a_neighbouring_part() -> None:
     # across the belt there (test_controller.py has the geometry).
     cell = _episode(SLOWEST, 71012)
     assert cell.kpi.collisions == 0, dict(cell.kpi.collision_kinds)
+
+
+def test_a_lift_rises_over_a_part_that_comes_into_view_under_it() -> None:
+    # A person at 0.85 m slowed the lift of a 30 mm prism to 4 s. Its height was set at
+    # the grasp, when the camera saw no other part, so the prism's bottom cleared only the
+    # belt; a cube that entered meanwhile rode into it, was pushed off the belt with it to
+    # the medium table and lay in the next slot, and the next prism came down on the cube.
+    cell = _episode(SLOW_PRECISE, 72020)
+    assert cell.controller.lifts_raised > 0, "no lift sees a new part any more: this test needs another seed"
+    assert cell.kpi.collisions == 0, dict(cell.kpi.collision_kinds)
+    assert cell.kpi.placed_ok == 12
