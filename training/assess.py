@@ -10,7 +10,9 @@ set point. From those episodes:
 - the two-way split of each objective's sum of squares into policy, seed and
   residual parts over the scripted controller and the entries (docs/objectives.md);
 - the share of the scripted controller's episodes at an objective's ceiling;
-- collisions per entry (an entry must have none).
+- collisions per entry (an entry must have none);
+- each entry against the scripted set point at the entry's own weights: the mean
+  utility difference w . (score - scripted score), paired by seed, and its verdict.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from sim_client.layout import OBJECTIVES
+from training.paired import paired_verdict
 from training.seeds import CALIBRATION_SEEDS
 from training.variance import ceiling_share, two_way_split
 
@@ -69,6 +72,18 @@ def weight_blind(entry: Any, samples: int = 64) -> bool:
         if not np.array_equal(entry.act_raw(obs), entry.act_raw(other)):
             return False
     return True
+
+
+def versus_scripted(
+    fresh: dict[str, NDArray[np.float64]], weights: dict[str, Sequence[float] | NDArray[np.float64]]
+) -> dict[str, dict[str, Any]]:
+    """Per entry: w . (its scores - the scripted set point's) on each seed, its mean, p and verdict."""
+    out: dict[str, dict[str, Any]] = {}
+    for key, w in weights.items():
+        d = (fresh[key] - fresh[SCRIPTED]) @ np.asarray(w, dtype=np.float64)
+        p, verdict = paired_verdict(d)
+        out[key] = {"diff": float(d.mean()), "p": p, "verdict": verdict}
+    return out
 
 
 def calibration_share(
@@ -123,6 +138,7 @@ def assess(
     table = np.stack([fresh[i] for i in unique])  # (distinct policies, seeds, 6)
     split = {name: two_way_split(table[:, :, j])._asdict() for j, name in enumerate(OBJECTIVES)}
     ceiling = {name: ceiling_share(fresh[SCRIPTED][:, j]) for j, name in enumerate(OBJECTIVES)}
+    versus = versus_scripted(fresh, {e.id: e.weights for e in loaded.entries})
     return {
         "archive": str(archive),
         "seeds": [int(s) for s in seeds],
@@ -139,6 +155,10 @@ def assess(
         "collisions": {i: int(sum(runs[r]["collisions"])) for i, r in rep.items()},
         "fresh_mean": {i: fresh[i].mean(axis=0).tolist() for i in ids},
         "stored_mean": {k: m.tolist() for k, (m, _) in stored.items()},
+        "versus_scripted": {
+            "per_entry": versus,
+            **{v: sum(r["verdict"] == v for r in versus.values()) for v in ("win", "tie", "loss")},
+        },
     }
 
 
@@ -159,6 +179,14 @@ def format_report(r: dict[str, Any]) -> str:
             f"{name:<12} {100 * s['policy']:6.1f}% {100 * s['seed']:6.1f}% {100 * s['residual']:6.1f}% "
             f"{100 * cal['per_objective'][name]:6.1f}% {100 * r['scripted_at_ceiling'][name]:19.1f}%"
         )
+    vs = r["versus_scripted"]
+    diffs = [e["diff"] for e in vs["per_entry"].values()]
+    spread = f"; utility difference {min(diffs):+.4f} .. {max(diffs):+.4f}" if diffs else ""
+    lines += [
+        "",
+        f"against the scripted set point at each entry's weights (paired t, alpha 0.05): "
+        f"{vs['win']} better, {vs['tie']} ties, {vs['loss']} worse{spread}",
+    ]
     hit = {k: v for k, v in r["collisions"].items() if v}
     lines += ["", f"collisions: {sum(hit.values())} ({', '.join(hit) if hit else 'none'})"]
     return "\n".join(lines)

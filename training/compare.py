@@ -25,12 +25,12 @@ from scipy import stats
 
 from sim_client.layout import OBJECTIVES
 from training.algorithms import DEPENDS
+from training.paired import ALPHA, paired_verdict
 from training.runs import rescore, run_one
 
 log = logging.getLogger(__name__)
 REFERENCE = "apo-morl"
 BASELINE = "scripted"
-ALPHA = 0.05
 
 
 def _task(algorithm: str, seed: int, budget: str, out_dir: str, overrides: dict[str, Any] | None = None) -> str:
@@ -135,12 +135,7 @@ def paired_vs_baseline(runs: list[dict[str, Any]], base: list[dict[str, Any]], a
     rows = []
     for p in range(a.shape[0]):
         d = a[p] - b[p]
-        if np.ptp(d) < 1e-12:
-            # No spread (the same policy, or a constant offset): the t statistic is undefined.
-            pval = 0.0 if abs(float(d[0])) > 1e-12 else 1.0
-        else:
-            pval = float(stats.ttest_1samp(d, 0.0).pvalue)
-        verdict = "win" if pval < alpha and d.mean() > 0 else "loss" if pval < alpha and d.mean() < 0 else "tie"
+        pval, verdict = paired_verdict(d, alpha)
         rows.append({"diff": float(d.mean()), "p": pval, "verdict": verdict, "utility": float(a[p].mean())})
     counts = {v: sum(r["verdict"] == v for r in rows) for v in ("win", "tie", "loss")}
     return {"per_preference": rows, **counts, "episodes": int(a.shape[1]), "runs": len(runs)}

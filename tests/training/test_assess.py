@@ -8,7 +8,7 @@ import numpy as np
 
 from sim_client.layout import OBJECTIVES, OBSERVATION
 from tests.service.conftest import make_archive
-from training.assess import SCRIPTED, assess, calibration_share, format_report, weight_blind
+from training.assess import SCRIPTED, assess, calibration_share, format_report, versus_scripted, weight_blind
 from training.seeds import CALIBRATION_SEEDS
 
 
@@ -30,7 +30,10 @@ def test_assess_runs_every_entry_and_the_scripted_set_point(tmp_path: Path) -> N
     for name in OBJECTIVES:
         s = r["variance_split"][name]
         assert abs(s["policy"] + s["seed"] + s["residual"] - 1.0) < 1e-9 or s["total_ss"] == 0.0
-    assert "calibration:" in format_report(r)
+    assert set(r["versus_scripted"]["per_entry"]) == {"p000", "p001"}
+    assert sum(r["versus_scripted"][v] for v in ("win", "tie", "loss")) == 2
+    report = format_report(r)
+    assert "calibration:" in report and "against the scripted set point" in report
 
 
 class _Entry:
@@ -45,3 +48,22 @@ class _Entry:
 def test_weight_blind_tells_a_constant_from_a_preference_conditioned_policy() -> None:
     assert weight_blind(_Entry(reads_weights=False))
     assert not weight_blind(_Entry(reads_weights=True))
+
+
+def test_versus_scripted_pairs_by_seed_at_the_entry_s_own_weights() -> None:
+    rng = np.random.default_rng(0)
+    base = rng.uniform(0.3, 0.7, size=(20, 6))  # the scripted set point on 20 seeds
+    step = np.zeros(6)
+    step[0], step[1] = 0.02, -0.02  # better in throughput, worse in cycle time, on every seed
+    noise = rng.normal(0.0, 0.002, size=(20, 6))
+    fresh = {SCRIPTED: base, "faster": base + step + noise, "same": base.copy()}
+    first = [0.75, 0.05, 0.05, 0.05, 0.05, 0.05]
+    second = [0.05, 0.75, 0.05, 0.05, 0.05, 0.05]
+    r = versus_scripted(fresh, {"faster": first, "same": first})
+    assert r["faster"]["verdict"] == "win" and r["faster"]["diff"] > 0.01
+    assert r["same"] == {"diff": 0.0, "p": 1.0, "verdict": "tie"}
+    # The same episodes, judged at weights that put cycle time first: a loss.
+    assert versus_scripted(fresh, {"faster": second})["faster"]["verdict"] == "loss"
+    # Seed-to-seed spread far larger than the gain of 0.014: a tie.
+    wide = {SCRIPTED: base, "faster": base + step + rng.normal(0.0, 0.2, size=(20, 6))}
+    assert versus_scripted(wide, {"faster": first})["faster"]["verdict"] == "tie"
