@@ -52,7 +52,7 @@ from training.preferences import AdaptivePreferences, project_to_simplex_with_fl
 from training.racing import Candidate, Episode, RacingArchive
 from training.replay import PrioritizedReplay
 from training.seeds import CERTIFICATION_SEEDS, SELECTION_SEEDS, train_seed
-from training.selection_pool import PolicySpec, SelectionPool
+from training.selection_pool import EpisodeResult, PolicySpec, Rollout, SelectionPool, rollout_constant
 from training.setpoints import ScoreModel, best_for, candidate_pool, latin_hypercube, propose
 
 log = logging.getLogger(__name__)
@@ -176,7 +176,9 @@ class ApoMorlTrainer:
         per_episode = ticks_per_episode(self.cell_config)
         self.total_ticks = cfg.max_ticks if cfg.max_ticks is not None else cfg.episodes * per_episode
         self._constants: dict[int, NDArray[np.float32]] = {}
-        self._timing = {"updates": 0, "update_s": 0.0, "ticks": 0, "tick_s": 0.0}
+        self._timing = {"updates": 0, "update_s": 0.0, "ticks": 0, "tick_s": 0.0, "unused_ticks": 0}
+        # Selection episodes run ahead of the race so the workers stay busy: (snapshot, g, seed) -> result.
+        self._prefetched: dict[tuple[int, int | None, int], EpisodeResult] = {}
 
     # --- budget -------------------------------------------------------------------
     def _budget_left(self) -> bool:
@@ -246,14 +248,45 @@ class ApoMorlTrainer:
         state = {k: v.detach().cpu().numpy() for k, v in self.state.snapshots[cand.snapshot].items()}
         return ("actor", self.cfg.actor_hidden, state)
 
+    def _selection_weights(self, g: int | None) -> NDArray[np.float64]:
+        return self.grid[g] if g is not None else np.full(layout.N_OBJECTIVES, 1.0 / layout.N_OBJECTIVES)
+
     def _evaluate(self, cand: Candidate, g: int | None, seeds: Sequence[int]) -> list[Episode]:
         """Selection episodes of a candidate (with grid preference g in its observation)."""
-        w = self.grid[g] if g is not None else np.full(layout.N_OBJECTIVES, 1.0 / layout.N_OBJECTIVES)
+        missing = [sd for sd in seeds if (cand.snapshot, g, sd) not in self._prefetched]
+        ran = iter(self.selection.run(self._policy_spec(cand), self._selection_weights(g), missing) if missing else [])
         out = []
-        for scores, kpis, steps in self.selection.run(self._policy_spec(cand), w, seeds):
+        for sd in seeds:
+            got = self._prefetched.pop((cand.snapshot, g, sd), None)
+            scores, kpis, steps = got if got is not None else next(ran)
             self.selection_ticks += steps
             out.append(Episode(scores, int(kpis["collisions"]), kpis))
         return out
+
+    def _prefetch_screens(self, offers: Sequence[tuple[Candidate, int | None]]) -> None:
+        """Run the screening episodes of several offers in one batch, before the race asks for them.
+
+        The race screens one offer at a time on `archive_screen` seeds, which keeps
+        only part of the workers busy. The screening episodes of a new candidate do
+        not depend on the race's outcome (only what follows them does), so they can
+        run first, all at once; the race then takes them in its own order, and its
+        results and accounting are what they would have been.
+        """
+        if self.selection.workers <= 1:
+            return
+        keys = [
+            (cand, None if cand.weight_blind else g, sd)
+            for cand, g in offers
+            for sd in self.archive.seeds[: self.archive.screen]
+        ]
+        keys = [k for k in dict.fromkeys(keys) if self.archive.measured(k[0], k[1]) == 0]
+        jobs = [(self._policy_spec(c), self._selection_weights(g), sd) for c, g, sd in keys]
+        for (c, g, sd), result in zip(keys, self.selection.run_jobs(jobs), strict=True):
+            self._prefetched[(c.snapshot, g, sd)] = result
+
+    def _drop_prefetched(self) -> None:
+        self._timing["unused_ticks"] += sum(r[2] for r in self._prefetched.values())
+        self._prefetched.clear()
 
     def _snapshot(self, actor: Actor | None = None) -> int:
         """Store a copy of the actor (default: the current one); returns its id."""
@@ -293,9 +326,11 @@ class ApoMorlTrainer:
         """Race the current actor, conditioned on each of these grid preferences."""
         sid = self._snapshot()
         cand = Candidate(sid, weight_blind=False, label=f"rl-e{self.state.episode}")
+        self._prefetch_screens([(cand, g) for g in grids])
         won: list[int] = []
         for g in grids:
             won += self.archive.offer(cand, self._evaluate, [g])
+        self._drop_prefetched()
         self._prune_snapshots()
         self._record_hv()
         return won
@@ -322,13 +357,21 @@ class ApoMorlTrainer:
             s.rounds += 1
         # One seed for the whole generation: its set points compare on equal terms.
         seed = train_seed(cfg.seed, s.episode)
+        actions = [np.asarray(x, dtype=np.float32) for x in xs]
+        weights = [np.asarray(w) for w in prefs]
+        # The generation's episodes are independent: on workers they run at once.
+        rollouts = self.selection.rollouts(actions, weights, seed) if self.selection.workers > 1 else None
         rows = []
-        for x, w, src in zip(xs, prefs, sources, strict=False):
-            rows.append(self._episode(np.asarray(w), src, seed=seed, constant=np.asarray(x, dtype=np.float32)))
+        for x, a, w, src in zip(xs, actions, weights, sources, strict=False):
+            ro = next(rollouts) if rollouts is not None else None
+            rows.append(self._episode(w, src, seed=seed, constant=a, rollout=ro))
             s.setpoints_x.append([float(v) for v in x])
             s.setpoints_y.append([float(v) for v in rows[-1]["_scores"]])
             if not self._stage1_left() or not self._budget_left():
                 break
+        if rollouts is not None:
+            # Episodes past the budget ran but train nothing; the learner's timing says so.
+            self._timing["unused_ticks"] += sum(ro.ticks for ro in rollouts)
         return rows
 
     def _stage2(self) -> None:
@@ -350,20 +393,27 @@ class ApoMorlTrainer:
         for x in pool.x[best_for(pool, self.grid, -cfg.setpoint_trust)]:
             if all(np.linalg.norm(x - c) > 1e-6 for c in chosen):
                 chosen.append(x)
-        for i, x in enumerate(chosen):
-            self.archive.offer(self._constant(x, "scripted" if i == 0 else f"setpoint{i}"), self._evaluate)
+        cands = [self._constant(x, "scripted" if i == 0 else f"setpoint{i}") for i, x in enumerate(chosen)]
+        self._prefetch_screens([(c, None) for c in cands])
+        for c in cands:
+            self.archive.offer(c, self._evaluate)
+        self._drop_prefetched()
         self._prune_snapshots()
         self._record_hv()
         s.stage = 3
 
     # --- one episode ---------------------------------------------------------------
     def _episode(
-        self, w: NDArray[np.float64], source: str, seed: int, constant: NDArray[np.float32] | None = None
+        self,
+        w: NDArray[np.float64],
+        source: str,
+        seed: int,
+        constant: NDArray[np.float32] | None = None,
+        rollout: Rollout | None = None,
     ) -> dict[str, Any]:
-        """One training episode: a constant set point (stage 1) or the actor with exploration (stage 3)."""
+        """One training episode: a constant set point (stage 1; `rollout` if it ran on a worker) or the
+        actor with exploration (stage 3)."""
         cfg, s, agent = self.cfg, self.state, self.agent
-        obs, _ = self.env.reset(seed=seed, options={"weights": w})
-        ticks0 = self.env.ticks
         losses: dict[str, list[float]] = {"critic_loss": [], "actor_loss": [], "q_scalar": []}
         noise = 0.0
         held: NDArray[np.float64] | float = 0.0
@@ -382,28 +432,35 @@ class ApoMorlTrainer:
         steps = NStep(agent.replay, cfg.n_step, cfg.gamma)
         info: dict[str, Any] = {}
         t_env = 0.0
-        while True:
-            if constant is not None:
-                action = constant
-            else:
+        if constant is not None:
+            # No learner update happens within a set point's episode, so it may have run elsewhere.
+            ro = rollout if rollout is not None else rollout_constant(self.env, constant, w, seed)
+            for o, a, r, n, term, trunc in ro.steps:
+                steps.add(o, a, r, n, term, end=term or trunc)
+            s.decisions += len(ro.steps)
+            ticks, t_env, info = ro.ticks, ro.env_s, ro.info
+        else:
+            obs, _ = self.env.reset(seed=seed, options={"weights": w})
+            ticks0 = self.env.ticks
+            while True:
                 action = np.clip(agent.act(obs, white, sde) + held, -1, 1).astype(np.float32)
-            t0 = time.perf_counter()
-            nxt, reward, terminated, truncated, info = self.env.step(action)
-            t_env += time.perf_counter() - t0
-            steps.add(obs, action, reward, nxt, terminated, end=terminated or truncated)
-            s.decisions += 1
-            obs = nxt
-            if constant is None and len(agent.replay) >= cfg.batch_size:
-                beta = cfg.per_beta0 + (1 - cfg.per_beta0) * min(1.0, s.ticks / max(1, self.total_ticks))
-                t1 = time.perf_counter()
-                for _ in range(cfg.updates_per_decision):
-                    for k, v in agent.update(beta).items():
-                        losses[k].append(v)
-                self._timing["update_s"] += time.perf_counter() - t1
-                self._timing["updates"] += cfg.updates_per_decision
-            if terminated or truncated:
-                break
-        ticks = self.env.ticks - ticks0
+                t0 = time.perf_counter()
+                nxt, reward, terminated, truncated, info = self.env.step(action)
+                t_env += time.perf_counter() - t0
+                steps.add(obs, action, reward, nxt, terminated, end=terminated or truncated)
+                s.decisions += 1
+                obs = nxt
+                if len(agent.replay) >= cfg.batch_size:
+                    beta = cfg.per_beta0 + (1 - cfg.per_beta0) * min(1.0, s.ticks / max(1, self.total_ticks))
+                    t1 = time.perf_counter()
+                    for _ in range(cfg.updates_per_decision):
+                        for k, v in agent.update(beta).items():
+                            losses[k].append(v)
+                    self._timing["update_s"] += time.perf_counter() - t1
+                    self._timing["updates"] += cfg.updates_per_decision
+                if terminated or truncated:
+                    break
+            ticks = self.env.ticks - ticks0
         s.ticks += ticks
         self._timing["ticks"] += ticks
         self._timing["tick_s"] += t_env
@@ -565,6 +622,8 @@ class ApoMorlTrainer:
                 "env_ticks_per_s": tm["ticks"] / tm["tick_s"] if tm["tick_s"] > 0 else None,
                 "update_s": tm["update_s"],
                 "env_s": tm["tick_s"],
+                # Ticks that ran on workers ahead of need and were never used (stage 1 past the budget).
+                "unused_ticks": tm["unused_ticks"],
             },
             "cell_config_hash": self.cell_config.config_hash(),
         }

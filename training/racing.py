@@ -124,6 +124,11 @@ class RacingArchive:
             m.episodes.extend(new)
         return m
 
+    def measured(self, cand: Candidate, g: int | None) -> int:
+        """How many selection episodes the candidate has run at this conditioning."""
+        m = self._memo.get((cand.snapshot, None if cand.weight_blind else g))
+        return 0 if m is None else m.n
+
     def offer(self, cand: Candidate, evaluate: Evaluator, grids: Sequence[int] | None = None) -> list[int]:
         """Race the candidate at the given grid preferences (default: all); returns where it became elite."""
         targets = list(range(len(self.grid))) if grids is None else list(grids)

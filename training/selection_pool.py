@@ -1,18 +1,22 @@
-"""Selection episodes on several processes: the archive's racing is most of a run's ticks.
+"""Selection episodes, and first-stage training episodes, on several processes.
 
 A default run (200 episodes) spent 666 633 ticks racing candidates against the
 archive and 270 759 training, in one process on a 2-core machine. Each selection
 episode is fixed by its seed (common random numbers), so the episodes of one
 candidate can run anywhere and in any order: a pool of worker processes, each
 with its own cell, runs one seed per task and the results come back in seed
-order, exactly as one process would have produced them.
+order, exactly as one process would have produced them. The first stage's training
+episodes (constant set points, no learner update in between) are independent
+in the same way, and come back as their decisions' transitions.
 """
 
 from __future__ import annotations
 
 import multiprocessing as mp
+import time
 from collections.abc import Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -20,21 +24,64 @@ from numpy.typing import NDArray
 
 from sim_client.cell import Cell
 from sim_client.config import CellConfig
+from sim_client.env import SortingCellEnv
 
 #: ("constant", action) or ("actor", hidden layer sizes, state dict as numpy arrays)
 PolicySpec = tuple[Any, ...]
 #: (scores, KPI summary, ticks) of one episode
 EpisodeResult = tuple[NDArray[np.float64], dict[str, Any], int]
 
-#: The worker process's own cell, made once by the pool's initializer.
-_WORKER: dict[str, Cell] = {}
+#: (policy, weights, seed) of one selection episode
+Job = tuple[PolicySpec, NDArray[np.float64], int]
+#: (observation, action, reward, next observation, terminated, truncated) of one decision
+Step = tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.float32], NDArray[np.float32], bool, bool]
+
+#: The worker process's own cell (made by the pool's initializer) and training env (made on first use).
+_WORKER: dict[str, Any] = {}
 
 
 def _init_worker(cell_config: CellConfig) -> None:
     import torch
 
     torch.set_num_threads(1)
+    _WORKER["config"] = cell_config
     _WORKER["cell"] = Cell(cell_config)
+
+
+@dataclass(frozen=True)
+class Rollout:
+    """One training episode of a constant action: every decision's transition, and how it ended."""
+
+    steps: list[Step]
+    info: dict[str, Any]
+    """the last decision's info (final scores and KPIs)"""
+    ticks: int
+    env_s: float
+    """seconds spent in the env's step"""
+
+
+def rollout_constant(
+    env: SortingCellEnv, action: NDArray[np.float32], weights: NDArray[np.float64], seed: int
+) -> Rollout:
+    """Run one episode holding `action` (the first stage of APO-MORL), as the trainer's own env would."""
+    obs, _ = env.reset(seed=seed, options={"weights": weights})
+    ticks0 = env.ticks
+    steps: list[Step] = []
+    env_s = 0.0
+    while True:
+        t0 = time.perf_counter()
+        nxt, reward, terminated, truncated, info = env.step(action)
+        env_s += time.perf_counter() - t0
+        steps.append((obs, action, reward, nxt, terminated, truncated))
+        obs = nxt
+        if terminated or truncated:
+            return Rollout(steps, info, env.ticks - ticks0, env_s)
+
+
+def _rollout_task(action: NDArray[np.float32], weights: NDArray[np.float64], seed: int) -> Rollout:
+    if "env" not in _WORKER:
+        _WORKER["env"] = SortingCellEnv(_WORKER["config"])
+    return rollout_constant(_WORKER["env"], action, weights, seed)
 
 
 def build_policy(spec: PolicySpec) -> Any:
@@ -48,7 +95,11 @@ def build_policy(spec: PolicySpec) -> Any:
     from training.agent import TorchPolicy
     from training.nets import Actor
 
-    actor = Actor(tuple(spec[1]))
+    # The new layers' random initialisation, overwritten at once, must not draw from the
+    # process's torch generator: in a one-process run that is the learner's, and a
+    # selection episode run here would otherwise change its target noise from then on.
+    with torch.random.fork_rng(devices=[]):
+        actor = Actor(tuple(spec[1]))
     actor.load_state_dict({k: torch.as_tensor(v) for k, v in spec[2].items()})
     return TorchPolicy(actor)
 
@@ -88,6 +139,23 @@ class SelectionPool:
                 yield run_one(spec, weights, s, self._cell)
             return
         futures = [self._pool.submit(run_one, spec, weights, s) for s in seeds]
+        for f in futures:
+            yield f.result()
+
+    def run_jobs(self, jobs: Sequence[Job]) -> list[EpisodeResult]:
+        """Episodes of several (policy, weights, seed) at once, in job order: the workers stay busy."""
+        if self._pool is None:
+            return [r for spec, w, s in jobs for r in self.run_iter(spec, w, [s])]
+        futures = [self._pool.submit(run_one, spec, w, s) for spec, w, s in jobs]
+        return [f.result() for f in futures]
+
+    def rollouts(
+        self, actions: Sequence[NDArray[np.float32]], weights: Sequence[NDArray[np.float64]], seed: int
+    ) -> Iterator[Rollout]:
+        """Training episodes of constant actions on the workers, yielded in order (needs workers > 1)."""
+        if self._pool is None:
+            raise RuntimeError("rollouts need worker processes; with one, the trainer runs them on its own env")
+        futures = [self._pool.submit(_rollout_task, a, w, seed) for a, w in zip(actions, weights, strict=True)]
         for f in futures:
             yield f.result()
 
