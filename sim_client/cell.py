@@ -633,6 +633,7 @@ class Cell:
         k.yaw_errors_deg.append(yaw_deg)
         # Pose error: position plus the arc the yaw error moves the part's end through.
         k.pose_errors_mm.append(err_mm + 1000.0 * p.spec.dims[0] / 2 * abs(dyaw))
+        k.placed_kinds.append(p.spec.name)
 
     # --- observation -------------------------------------------------------------
     def observation(self) -> NDArray[np.float32]:

@@ -36,6 +36,8 @@ class KpiAccumulator:
     pos_errors_mm: list[float] = field(default_factory=list)
     yaw_errors_deg: list[float] = field(default_factory=list)
     pose_errors_mm: list[float] = field(default_factory=list)
+    placed_kinds: list[str] = field(default_factory=list)
+    """the part kind of each entry of pose_errors_mm (training.placement_study)"""
     accel_integral: float = 0.0
     jerk_integral: float = 0.0
     torque_integral: float = 0.0
