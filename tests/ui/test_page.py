@@ -127,10 +127,12 @@ def test_kpis_and_loop_statistics_update_at_5_hz_or_more(browser: Browser, svc: 
 def test_cell_view_is_live_at_5_fps_or_more_and_changes(browser: Browser, svc: Service) -> None:
     page, _ = open_page(browser, svc, "viewer")
     wait_js(page, "Number(document.querySelector('#cell').dataset.frames) >= 2", 15.0)
-    # The counter moves when a frame's src is set, before it decodes; until then the
-    # image has no width (a CI run read 0 here), so wait for a decoded frame first.
-    wait_js(page, "document.querySelector('#cell').complete && document.querySelector('#cell').naturalWidth > 0", 5.0)
-    assert page.evaluate("document.querySelector('#cell').naturalWidth") == 640
+    # Each new frame sets the image's src, and until it decodes the image has no width:
+    # a check and a later read can straddle one (two CI runs read 0). Read the width in
+    # the same evaluation that sees a decoded frame.
+    decoded = "(() => { const i = document.querySelector('#cell'); return i.complete ? i.naturalWidth : 0; })()"
+    width = wait_for(lambda: page.evaluate(decoded), what="a decoded cell frame")
+    assert width == 640
     first = page.locator("#cell").screenshot()
     _, f0 = counters(page)
     time.sleep(3.0)
