@@ -12,10 +12,13 @@ DEPLOY: Final = REPO / "deploy"
 HISTOGRAMS: Final = frozenset(
     {
         "apo_inference_seconds",
+        "apo_inference_warm_seconds",
         "apo_tick_compute_seconds",
         "apo_tick_lateness_seconds",
         "apo_switch_latency_seconds",
+        "apo_halt_latency_seconds",
         "apo_http_request_seconds",
+        "apo_render_seconds",
     }
 )
 COUNTERS: Final = frozenset(
@@ -26,6 +29,10 @@ COUNTERS: Final = frozenset(
         "apo_switches_total",
         "apo_fallbacks_total",
         "apo_rejected_inputs_total",
+        "apo_audit_write_failures_total",
+        "apo_state_save_failures_total",
+        "apo_state_restore_lost_total",
+        "apo_render_frames_total",
     }
 )
 KPIS: Final = frozenset(
@@ -47,10 +54,17 @@ GAUGES: Final = (
             "apo_estop",
             "apo_archive_version",
             "apo_active_entry_info",
+            "apo_opcua_sessions",
+            "apo_opcua_subscriptions",
+            "apo_state_version",
+            "apo_render_fps",
+            "apo_render_active",
+            "apo_ui_streams",
         }
     )
     | KPIS
 )
+#: Every apo_* metric the service exports; tests/service/test_rest.py checks it against a live /metrics.
 METRICS: Final = HISTOGRAMS | COUNTERS | GAUGES
 #: Series a query may name: every metric, a histogram's _bucket/_sum/_count, and Prometheus' own `up`.
 SERIES: Final = (

@@ -13,6 +13,7 @@ import httpx
 import numpy as np
 import pytest
 
+from tests.deploy.contract import COUNTERS, GAUGES, HISTOGRAMS
 from tests.service.conftest import Service, make_archive
 
 OBJ = ("throughput", "cycle_time", "energy", "precision", "wear", "safety")
@@ -58,6 +59,23 @@ def test_health_status_and_metrics(service: Service) -> None:
     # Histogram buckets reach down to 10 us.
     assert 'apo_inference_seconds_bucket{le="1e-05"}' in text
     assert "apo_http_request_seconds_count" in text
+
+
+def test_metrics_endpoint_exports_exactly_the_deploy_contract(service: Service) -> None:
+    """deploy/ (alerts, dashboard) may rely on the contract's names; a renamed or new metric must update it."""
+    with service.client("viewer") as c:
+        text = c.get("/metrics").text
+    # prometheus_client also writes each counter's and histogram's *_created as a gauge family of its own.
+    types = {
+        name: kind
+        for name, kind in re.findall(r"^# TYPE (apo_\w+) (\w+)$", text, re.M)
+        if not name.endswith("_created")
+    }
+    exported = {kind: {n for n, k in types.items() if k == kind} for kind in ("histogram", "counter", "gauge")}
+    assert set(types.values()) <= {"histogram", "counter", "gauge"}, types
+    assert exported["histogram"] == HISTOGRAMS
+    assert exported["counter"] == COUNTERS
+    assert exported["gauge"] == GAUGES
 
 
 def test_counters_are_integers_and_empty_fields_are_left_out(service: Service) -> None:
