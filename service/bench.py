@@ -3,7 +3,10 @@
 What it measures, each as p50 / p95 / p99 / p99.9 / max:
 
 - policy inference: ONNX Runtime as the service calls it, beside torch eager on
-  the same weights (when torch is installed) and a plain numpy forward pass;
+  the same weights (when torch is installed) and a plain numpy forward pass, on the
+  archive's largest policy file (the heaviest network);
+- inference in the loop, per policy file: the switches cycle through entries of
+  distinct files, the largest first, so the heaviest network runs in the loop too;
 - tick compute and tick lateness, read raw from the service (`/api/v1/loop/samples`);
 - switch latency, measured by the service from receiving a request to the first
   tick acting on the new entry, for REST priority changes and OPC UA method calls;
@@ -213,18 +216,21 @@ def _time_calls(fn: Callable[[], object], calls: int) -> list[float]:
 
 
 def inference_bench(archive: Path, calls: int) -> dict[str, Any]:
-    """One entry's action through ORT (as the service calls it), torch eager and numpy."""
+    """The heaviest entry's action through ORT (as the service calls it), torch eager and numpy."""
     from policy_store import PolicyStore
     from sim_client.config import CellConfig
     from sim_client.layout import OBSERVATION, layouts_dict
 
     store = PolicyStore(layouts_dict(), expected_config_hash=CellConfig().config_hash())
     loaded = store.load(archive)
-    entry = loaded.entries[0]
+    # The largest file is the slowest network (a constant set point is a few Shape/Expand nodes).
+    entry = max(loaded.entries, key=lambda e: (loaded.path / e.entry.file).stat().st_size)
     rng = np.random.default_rng(0)
     obs = rng.uniform(OBSERVATION.low, OBSERVATION.high).astype(np.float32)
     result: dict[str, Any] = {
         "entry": entry.id,
+        "file": entry.entry.file,
+        "file_bytes": (loaded.path / entry.entry.file).stat().st_size,
         "calls": calls,
         "onnxruntime": summarise(_time_calls(lambda: entry.act(obs), calls)),
     }
@@ -319,7 +325,11 @@ class Load:
     notifications: list[int] = field(default_factory=list)
     rss_bytes: list[float] = field(default_factory=list)
     ticks: list[tuple[float, float, float]] = field(default_factory=list)  # compute, lateness, inference
+    tick_ids: list[int] = field(default_factory=list)  # the tick number of each row of `ticks`
     switches: list[tuple[str, float]] = field(default_factory=list)
+    switched_to: list[tuple[int, str]] = field(default_factory=list)  # (first tick on it, entry)
+    first_entry: str = ""  # active when the measurement started
+    files: dict[str, str] = field(default_factory=dict)  # entry -> its policy file
     warm: list[float] = field(default_factory=list)  # the core's warm-up pass before deciding ticks
 
 
@@ -448,8 +458,10 @@ async def _collector(client: httpx.AsyncClient, start_tick: int, until: float, l
             (c, late, inf if dec else float("nan"))
             for c, late, inf, dec in zip(r["compute_s"], r["lateness_s"], r["inference_s"], r["decided"], strict=True)
         ]
+        load.tick_ids += range(r["first_tick"], r["first_tick"] + n)
         load.warm += [w for w in r.get("warm_s", []) if w > 0]
         load.switches += [(s["interface"], s["latency_s"]) for s in r["switches"]]
+        load.switched_to += [(s["tick"], s["entry"]) for s in r["switches"] if "entry" in s]
         last = r["first_tick"] + n - 1 if n else last
         with contextlib.suppress(httpx.HTTPError, ValueError):
             text = (await client.get("/metrics")).text
@@ -460,28 +472,59 @@ async def _collector(client: httpx.AsyncClient, start_tick: int, until: float, l
             return last
 
 
-async def _targets(client: httpx.AsyncClient) -> list[list[float]]:
-    """Four entries with distinct weights: REST alternates two, OPC UA the other two."""
-    entries = (await client.get("/api/v1/policies")).json()["entries"]
+def pick_targets(entries: list[dict[str, Any]], sizes: dict[str, int]) -> list[dict[str, Any]]:
+    """Four entries, of distinct policy files where the archive has them, the largest file first.
+
+    REST alternates the first two and OPC UA the other two, so the heaviest network runs
+    in the loop. (Every fourth entry, as before, were all one constant set point.)
+    """
     if len(entries) < 4:
         raise RuntimeError("the archive needs at least 4 entries for the switch benchmark")
-    step = len(entries) // 4
-    return [[e["weights"][o] for o in OBJECTIVES] for e in entries[::step][:4]]
+    by_file: dict[str, dict[str, Any]] = {}
+    for e in entries:
+        by_file.setdefault(e["file"], e)
+    ranked = sorted(by_file.values(), key=lambda e: -sizes.get(e["file"], 0))  # stable: archive order on ties
+    rest = [e for e in entries if e not in ranked]
+    return (ranked + rest)[:4]
 
 
-async def run_load(cfg: BenchConfig, url: str, endpoint: str) -> tuple[Load, dict[str, Any], dict[str, Any]]:
+async def _targets(client: httpx.AsyncClient, load: Load, sizes: dict[str, int]) -> list[list[float]]:
+    entries = (await client.get("/api/v1/policies")).json()["entries"]
+    load.files = {e["id"]: e["file"] for e in entries}
+    return [[e["weights"][o] for o in OBJECTIVES] for e in pick_targets(entries, sizes)]
+
+
+def inference_by_file(load: Load) -> dict[str, NDArray[np.float64]]:
+    """In-loop inference (ms, deciding ticks) split by the policy file of the entry that ran each tick."""
+    ticks = np.asarray(load.ticks, dtype=np.float64).reshape(-1, 3)
+    ids = np.asarray(load.tick_ids, dtype=np.int64)
+    switched = sorted(load.switched_to)
+    starts = np.asarray([t for t, _ in switched], dtype=np.int64)
+    names = [load.first_entry] + [e for _, e in switched]
+    active = np.searchsorted(starts, ids, side="right")  # index into names: 0 before the first switch
+    out: dict[str, list[float]] = {}
+    for k, inf in zip(active, ticks[:, 2], strict=True):
+        if not np.isnan(inf):
+            out.setdefault(load.files.get(names[k], names[k]), []).append(inf)
+    return {f: np.asarray(v) for f, v in sorted(out.items())}
+
+
+async def run_load(
+    cfg: BenchConfig, url: str, endpoint: str, sizes: dict[str, int] | None = None
+) -> tuple[Load, dict[str, Any], dict[str, Any]]:
     headers = {"Authorization": f"Bearer {cfg.api_key}"}
     load = Load()
     limits = httpx.Limits(max_connections=64, max_keepalive_connections=64)
     with tempfile.TemporaryDirectory(prefix="apo-bench-pki-") as tmp_s:
         tmp = Path(tmp_s)
         async with httpx.AsyncClient(base_url=url, headers=headers, timeout=10, limits=limits) as client:
-            targets = await _targets(client)
+            targets = await _targets(client, load, sizes or {})
             loop = asyncio.get_running_loop()
             # Warm-up: the same load, not recorded.
             await _open_loop(client, cfg.rate, loop.time() + cfg.warmup, load, record=False)
             before = (await client.get("/api/v1/loop/samples", params={"since_tick": 10**12})).json()["counts"]
             start_tick = int(before["ticks"])
+            load.first_entry = (await client.get("/api/v1/status")).json()["active"]["entry"]
             until = loop.time() + cfg.duration
             tasks = [
                 _open_loop(client, cfg.rate, until, load, record=True),
@@ -522,6 +565,7 @@ def report(
         "tick_compute_ms": summarise(ticks[:, 0]),
         "tick_lateness_ms": summarise(ticks[:, 1]),
         "tick_inference_ms": summarise(ticks[:, 2]),
+        "tick_inference_by_file_ms": {f: summarise(v) for f, v in inference_by_file(load).items()},
         "tick_warm_ms": summarise(load.warm),
         "switch_rest_ms": summarise([v for i, v in load.switches if i == "rest"]),
         "switch_opcua_ms": summarise([v for i, v in load.switches if i == "opcua"]),
@@ -550,6 +594,8 @@ def format_table(r: dict[str, Any]) -> str:
             rows.append((label, inf[key], ARTICLE_CLAIMS["inference"][0] if key == "onnxruntime" else ""))
     if r.get("tick_inference_ms"):
         rows.append(("inference, in the loop (decisions)", r["tick_inference_ms"], ""))
+    for file, s in (r.get("tick_inference_by_file_ms") or {}).items():
+        rows.append((f"  in the loop, {file}", s, ""))
     if r.get("tick_warm_ms"):
         rows.append(("warm-up pass before the deadline", r["tick_warm_ms"], ""))
     rows += [
@@ -581,6 +627,10 @@ def format_table(r: dict[str, Any]) -> str:
         if rss
         else "resident memory: n/a",
         f"OPC UA notifications per subscriber: {r['opcua_notifications_per_subscriber']}, REST errors {errors}",
+    ]
+    if inf.get("file"):
+        lines.append(f"isolated inference: entry {inf['entry']}, {inf['file']} ({inf['file_bytes'] / 1024:.0f} KiB)")
+    lines += [
         f"machine: {r['machine']['cpu']}, {r['machine']['cores']} cores, {r['machine']['platform']}",
     ]
     return "\n".join(lines)
@@ -592,12 +642,14 @@ async def run(cfg: BenchConfig) -> dict[str, Any]:
     info = machine()
     archive = cfg.archive or (DEFAULT_ARCHIVE if cfg.url is None else None)
     inference = inference_bench(archive, cfg.inference_calls) if archive is not None else None
+    # Keyed as the manifest names files (relative to the archive); a remote service's archive is unknown here.
+    sizes = {p.relative_to(archive).as_posix(): p.stat().st_size for p in archive.rglob("*.onnx")} if archive else {}
     if cfg.url is None:
         async with local_service(cfg.archive) as (url, endpoint, _pid):
-            load, before, after = await run_load(cfg, url, endpoint)
+            load, before, after = await run_load(cfg, url, endpoint, sizes)
     else:
         endpoint = cfg.opcua or f"opc.tcp://{httpx.URL(cfg.url).host}:4840/apo-morl/"
-        load, before, after = await run_load(cfg, cfg.url, endpoint)
+        load, before, after = await run_load(cfg, cfg.url, endpoint, sizes)
     return report(cfg, load, before, after, inference, info)
 
 

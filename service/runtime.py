@@ -204,7 +204,8 @@ class Runtime:
         self._switch_latency: deque[float] = deque(maxlen=200)
         # Raw samples for the latency benchmark: 20 minutes of ticks, the last 5000 switches.
         self.samples: deque[tuple[int, float, float, float, bool, float]] = deque(maxlen=SAMPLES)
-        self.switch_samples: deque[tuple[int, str, float]] = deque(maxlen=5000)
+        # (tick, interface, latency, the entry it switched to): the benchmark times inference per entry from these.
+        self.switch_samples: deque[tuple[int, str, float, str]] = deque(maxlen=5000)
         # Stops and e-stops until a report shows them run; the stop port's threads append to
         # `_halts_sent` (a deque: thread-safe), the event loop moves them to `_halts_waiting`.
         self._halts_waiting: list[Halt] = []
@@ -857,7 +858,7 @@ class Runtime:
             # From the request to the start of the first tick that runs the new entry.
             latency = max(0.0, report.started - switch.requested_at)
             self._switch_latency.append(latency)
-            self.switch_samples.append((now["ticks"], switch.interface, latency))
+            self.switch_samples.append((now["ticks"], switch.interface, latency, switch.selection.id))
             m.switch_latency.labels(interface=switch.interface).observe(latency)
             self.counts["switches"] += 1
             m.switches.labels(interface=switch.interface).inc()

@@ -165,7 +165,11 @@ async def loop_samples(
         inference_s=[s[3] for s in ticks],
         decided=[s[4] for s in ticks],
         warm_s=[s[5] for s in ticks],
-        switches=[SwitchSample(tick=t, interface=i, latency_s=v) for t, i, v in rt.switch_samples if t > since_tick],
+        switches=[
+            SwitchSample(tick=t, interface=i, latency_s=v, entry=e)
+            for t, i, v, e in rt.switch_samples
+            if t > since_tick
+        ],
         halts=[HaltSample(**h) for h in rt.halt_samples],
         counts=dict(rt.counts),
     )

@@ -140,9 +140,10 @@ class AuditList(BaseModel):
 
 
 class SwitchSample(BaseModel):
-    tick: int
+    tick: int = Field(description="the first tick that ran the new entry")
     interface: str
     latency_s: float
+    entry: str = Field(description="the entry switched to")
 
 
 class HaltSample(BaseModel):

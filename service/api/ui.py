@@ -145,7 +145,7 @@ class StreamHub:
             "last_switch": rt.last_switch,
             # ms, rounded to the microsecond: [tick, compute, lateness]
             "samples": [[t, round(c * 1e3, 3), round(late * 1e3, 3)] for t, c, late, *_ in samples],
-            "switches": [[t, iface, round(v * 1e3, 3)] for t, iface, v in switches],
+            "switches": [[t, iface, round(v * 1e3, 3)] for t, iface, v, _ in switches],
             "render": dataclasses.asdict(self.renderer.stats()),
             "clients": self.clients,
         }

@@ -11,7 +11,7 @@ import numpy as np
 import onnxruntime as ort
 import pytest
 
-from service.bench import _graph_program, _numpy_forward, format_table, summarise
+from service.bench import Load, _graph_program, _numpy_forward, format_table, inference_by_file, pick_targets, summarise
 from tests.service.conftest import make_archive
 
 DEFAULT_ARCHIVE = Path(__file__).resolve().parents[2] / "policy_store" / "default_archive"
@@ -63,6 +63,39 @@ def test_summarise_percentiles() -> None:
     assert summarise([]) == {"n": 0}
 
 
+def test_switch_targets_put_the_largest_policy_file_in_the_loop() -> None:
+    entries = [
+        {"id": "e0", "file": "a.onnx"},
+        {"id": "e1", "file": "a.onnx"},
+        {"id": "e2", "file": "b.onnx"},
+        {"id": "e3", "file": "big.onnx"},
+        {"id": "e4", "file": "c.onnx"},
+        {"id": "e5", "file": "big.onnx"},
+    ]
+    picked = [e["id"] for e in pick_targets(entries, {"a.onnx": 10, "b.onnx": 10, "c.onnx": 10, "big.onnx": 600})]
+    assert picked == ["e3", "e0", "e2", "e4"]  # distinct files, the largest first, then archive order
+    # Fewer distinct files than targets: the rest are other entries, still four distinct ones.
+    two = [{"id": f"e{i}", "file": "a.onnx" if i % 2 else "b.onnx"} for i in range(5)]
+    assert [e["id"] for e in pick_targets(two, {})] == ["e0", "e1", "e2", "e3"]
+    with pytest.raises(RuntimeError, match="at least 4 entries"):
+        pick_targets(two[:3], {})
+
+
+def test_in_loop_inference_is_split_by_the_entry_that_ran_each_tick() -> None:
+    load = Load(first_entry="const", files={"const": "c.onnx", "actor": "actor.onnx", "const2": "c.onnx"})
+    nan = float("nan")
+    # Ticks 10..17; the policy decided on every other tick. A switch to the actor's entry
+    # takes effect at tick 12, and back to a constant at tick 16.
+    inference = [1.0, nan, 5.0, nan, 5.0, nan, 2.0, nan]
+    load.ticks = [(3.0, 0.0, v) for v in inference]
+    load.tick_ids = list(range(10, 18))
+    load.switched_to = [(16, "const2"), (12, "actor")]  # as the collector may read them: any order
+    split = inference_by_file(load)
+    assert set(split) == {"c.onnx", "actor.onnx"}
+    np.testing.assert_array_equal(split["actor.onnx"], [5.0, 5.0])
+    np.testing.assert_array_equal(split["c.onnx"], [1.0, 2.0])
+
+
 def test_short_run_reports_every_series(tmp_path: Path) -> None:
     archive = make_archive(tmp_path / "a", 8)
     out = tmp_path / "lat.json"
@@ -95,6 +128,10 @@ def test_short_run_reports_every_series(tmp_path: Path) -> None:
     assert "switch, OPC UA" in r.stdout and "missed deadlines" in r.stdout
     res = json.loads(out.read_text())
     assert res["inference_ms"]["onnxruntime"]["n"] == 20_000
+    # Every deciding tick is attributed to the file of the entry that ran it.
+    by_file = res["tick_inference_by_file_ms"]
+    assert len(by_file) >= 2, by_file
+    assert sum(s["n"] for s in by_file.values()) == res["tick_inference_ms"]["n"]
     assert res["tick_compute_ms"]["n"] >= 80  # about 120 ticks in 6 s
     assert res["switch_rest_ms"]["n"] >= 3 and res["switch_opcua_ms"]["n"] >= 3
     assert 0 < res["switch_rest_ms"]["max"] < 1000
