@@ -3,7 +3,10 @@
 Starts the service (`--dev`, on loopback) and runs, one after the other:
 
 1. `rest`: 200 concurrent REST clients (75 % status, 20 % metrics, 5 % priority PUTs; no wrong
-   keys: the login throttle would lock every client on loopback out, which is its job);
+   keys: the login throttle would lock every client on loopback out, which is its job). The
+   PUTs alternate the entry of the archive's largest policy file (its heaviest network) and
+   one of another file, and each later phase starts on the heaviest, so the in-loop
+   inference figure is the slowest network's;
 2. `opcua_sessions`: 50 OPC UA clients opening a session, reading, closing, over and over;
 3. `opcua_killed`: 20 processes that subscribe and are then SIGKILLed, leaving their sessions;
 4. `bodies`: unauthenticated 50 MB JSON bodies and oversized archive uploads, back to back.
@@ -39,12 +42,12 @@ from typing import Any
 import httpx
 import numpy as np
 
-from service.bench import NS_URI, free_port, local_service, machine, summarise
+from service.bench import NS_URI, free_port, local_service, machine, pick_targets, summarise
+from sim_client.layout import OBJECTIVES
 
 OPERATOR = {"Authorization": "Bearer dev-operator"}
 VIEWER = {"Authorization": "Bearer dev-viewer"}
 ADMIN = {"Authorization": "Bearer dev-admin"}
-WEIGHTS = ([3, 1, 1, 2, 1, 2], [1, 1, 3, 1, 2, 1])
 REST_EVERY = 4  # every fourth probe e-stop goes over REST
 APPLIED_WAIT = 0.25  # s between an e-stop's answer and the reset: it runs at the next tick (50 ms)
 
@@ -60,6 +63,7 @@ class Phase:
     estop_core_s: list[float] = field(default_factory=list)  # stop port, from the service taking the request
     estop_rest_s: list[float] = field(default_factory=list)  # REST route, from the client's send
     estop_rest_core_s: list[float] = field(default_factory=list)
+    entry: str = ""  # the entry active when the phase started
     start_tick: int = 0
     end_tick: int = 0
     notes: list[str] = field(default_factory=list)
@@ -153,7 +157,7 @@ async def estop_prober(url: str, stop_url: str, until: float, phase: Phase) -> N
     phase.notes += notes
 
 
-async def rest_clients(url: str, until: float, phase: Phase, n: int = 200) -> None:
+async def rest_clients(url: str, until: float, phase: Phase, weights: list[list[float]], n: int = 200) -> None:
     limits = httpx.Limits(max_connections=n, max_keepalive_connections=n)
     async with httpx.AsyncClient(timeout=30, limits=limits) as c:
 
@@ -164,7 +168,7 @@ async def rest_clients(url: str, until: float, phase: Phase, n: int = 200) -> No
                 x = rnd.random()
                 try:
                     if x < 0.05:
-                        r = await c.put(f"{url}/api/v1/priorities", headers=OPERATOR, json={"weights": WEIGHTS[i % 2]})
+                        r = await c.put(f"{url}/api/v1/priorities", headers=OPERATOR, json={"weights": weights[i % 2]})
                     elif x < 0.30:
                         r = await c.get(f"{url}/metrics")
                     else:
@@ -279,9 +283,19 @@ async def big_bodies(url: str, until: float, phase: Phase) -> None:
         k += 1
 
 
+async def _heaviest_first(c: httpx.AsyncClient, url: str, archive: Path) -> list[list[float]]:
+    """The weights of two entries: the largest policy file's and one of another file."""
+    entries = (await c.get(f"{url}/api/v1/policies", headers=VIEWER)).json()["entries"]
+    sizes = {p.relative_to(archive).as_posix(): p.stat().st_size for p in archive.rglob("*.onnx")}
+    return [[e["weights"][o] for o in OBJECTIVES] for e in pick_targets(entries, sizes)[:2]]
+
+
 async def run(seconds: float, archive: Path | None) -> dict[str, Any]:
+    from service.app import DEFAULT_ARCHIVE
+
+    targets: list[list[float]] = []
     phases: list[tuple[Phase, Callable[[str, str, float, Phase], Awaitable[None]]]] = [
-        (Phase("rest", seconds), lambda u, e, t, p: rest_clients(u, t, p)),
+        (Phase("rest", seconds), lambda u, e, t, p: rest_clients(u, t, p, targets)),
         (Phase("opcua_sessions", seconds), lambda u, e, t, p: opcua_sessions(e, t, p)),
         (Phase("opcua_killed", max(seconds, 25.0)), lambda u, e, t, p: opcua_killed(e, t, p)),
         (Phase("bodies", seconds), lambda u, e, t, p: big_bodies(u, t, p)),
@@ -289,12 +303,17 @@ async def run(seconds: float, archive: Path | None) -> dict[str, Any]:
     stop_port = free_port()
     stop_url = f"http://127.0.0.1:{stop_port}"
     async with local_service(archive, stop_port) as (url, endpoint, pid), httpx.AsyncClient(timeout=30) as c:
+        targets += await _heaviest_first(c, url, archive or DEFAULT_ARCHIVE)
         await c.post(f"{url}/api/v1/control/start", headers=OPERATOR)
         await asyncio.sleep(5.0)  # settle
         first = (await _status(c, url))["tick"]
         rss: list[dict[str, float]] = [rss_mb(pid)]
         loop = asyncio.get_running_loop()
         for phase, load in phases:
+            r = await c.put(f"{url}/api/v1/priorities", headers=OPERATOR, json={"weights": targets[0]})
+            r.raise_for_status()
+            phase.entry = r.json()["entry"]
+            await asyncio.sleep(0.2)  # the switch lands at the next tick
             phase.start_tick = (await _status(c, url))["tick"]
             until = loop.time() + phase.seconds
             t0 = time.monotonic()
@@ -344,6 +363,7 @@ def report(
         out["phases"].append(
             {
                 "name": ph.name,
+                "entry": ph.entry,
                 "seconds": ph.seconds,
                 "ticks": [ph.start_tick, ph.end_tick],
                 "requests": ph.requests,
@@ -374,7 +394,7 @@ def format_table(r: dict[str, Any]) -> str:
         f"warm-up pass before the deadline p50 / p99 {r.get('warm_ms', {}).get('p50', 0):.3f} / "
         f"{r.get('warm_ms', {}).get('p99', 0):.3f} ms",
         "",
-        "| phase | requests | lateness p99 ms | max ms | in-loop inference p99 ms | stop-port e-stops "
+        "| phase | requests | lateness p99 ms | max ms | in-loop inference p99 ms (entry at start) | stop-port e-stops "
         "| e-stop p50 / p99 / max ms, from sent | p99 from received "
         "| REST e-stops | REST p50 / p99 / max ms, from sent |",
         "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
@@ -383,7 +403,7 @@ def format_table(r: dict[str, Any]) -> str:
         e, lat, inf, rst = p["estop_ms"], p["lateness_ms"], p["inference_ms"], p["estop_rest_ms"]
         lines.append(
             f"| {p['name']} | {p['requests']} | {lat.get('p99', 0):.3f} | {lat.get('max', 0):.3f} | "
-            f"{inf.get('p99', 0):.3f} | {p['estops']} | "
+            f"{inf.get('p99', 0):.3f} ({p.get('entry') or '-'}) | {p['estops']} | "
             f"{e.get('p50', 0):.1f} / {e.get('p99', 0):.1f} / {e.get('max', 0):.1f} | "
             f"{p['estop_from_received_ms'].get('p99', 0):.1f} | {p['estops_rest']} | "
             f"{rst.get('p50', 0):.1f} / {rst.get('p99', 0):.1f} / {rst.get('max', 0):.1f} |"
