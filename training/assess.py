@@ -27,6 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from sim_client.layout import OBJECTIVES
+from training.evaluate import calibrated_coverage
 from training.paired import paired_verdict
 from training.seeds import CALIBRATION_SEEDS
 from training.variance import ceiling_share, two_way_split
@@ -131,6 +132,9 @@ def assess(
     ids = [SCRIPTED, *(e.id for e in loaded.entries)]
     stored = {e.id: (np.asarray(e.entry.objectives.mean), np.asarray(e.entry.objectives.ci95)) for e in loaded.entries}
     inside, pairs = calibration_share(stored, fresh)
+    # What a perfectly calibrated archive would show with this many fresh seeds (both means are noisy).
+    known = [calibrated_coverage(e.entry.episodes, len(seeds)) for e in loaded.entries if e.entry.episodes >= 2]
+    expected = float(np.mean(known)) if len(known) == len(loaded.entries) else None
     per_objective_inside = {
         name: float(np.mean([abs(fresh[k].mean(axis=0)[j] - m[j]) <= c[j] for k, (m, c) in stored.items()]))
         for j, name in enumerate(OBJECTIVES)
@@ -148,6 +152,7 @@ def assess(
             "inside": inside,
             "pairs": pairs,
             "share": inside / pairs if pairs else None,
+            "expected_if_calibrated": expected,
             "per_objective": per_objective_inside,
         },
         "variance_split": split,
@@ -169,7 +174,9 @@ def format_report(r: dict[str, Any]) -> str:
         f"{r['archive']}: {r['entries']} entries ({r['distinct_policies']} distinct policies), "
         f"{len(r['seeds'])} fresh seeds ({r['seeds'][0]}..{r['seeds'][-1]})",
         f"calibration: {cal['inside']}/{cal['pairs']} entry x objective pairs inside the stored 95 % CI "
-        f"({100 * cal['share']:.1f} %)",
+        f"({100 * cal['share']:.1f} %; {100 * cal['expected_if_calibrated']:.1f} % expected if perfectly calibrated)"
+        if cal.get("expected_if_calibrated") is not None
+        else f"({100 * cal['share']:.1f} %)",
         "",
         f"{'objective':<12} {'policy':>7} {'seed':>7} {'resid.':>7} {'CI ok':>7} {'scripted at ceiling':>20}",
     ]

@@ -25,6 +25,7 @@ from scipy import stats
 
 from sim_client.layout import OBJECTIVES
 from training.algorithms import DEPENDS
+from training.evaluate import calibrated_coverage
 from training.paired import ALPHA, paired_verdict
 from training.runs import rescore, run_one
 
@@ -141,20 +142,24 @@ def paired_vs_baseline(runs: list[dict[str, Any]], base: list[dict[str, Any]], a
     return {"per_preference": rows, **counts, "episodes": int(a.shape[1]), "runs": len(runs)}
 
 
-def calibration(run: dict[str, Any]) -> dict[str, Any] | None:
+def calibration(run: dict[str, Any], stored_n: int | None = None) -> dict[str, Any] | None:
     """Share of (deployed archive entry x objective) whose test mean lies inside the stored 95 % CI.
 
-    Needs the run's stored estimates (APO-MORL's archive); None otherwise.
+    Needs the run's stored estimates (APO-MORL's archive); None otherwise. `expected` is that share
+    for a perfectly calibrated archive (`calibrated_coverage`), when it is known how many episodes
+    each stored estimate came from: its own count, else the run's certification, else `stored_n`.
     """
     stored = run.get("info", {}).get("stored_estimates")
     if not stored:
         return None
+    stored_n = (run["info"].get("certification") or {}).get("estimate_episodes") or stored_n
     labels = run["front"]["labels"]
     scores = np.asarray(run["front"]["scores"], dtype=np.float64)
     seen: dict[str, int] = {}
     for i, lab in enumerate(labels):
         seen.setdefault(lab, i)
     inside = total = 0
+    coverage: list[float | None] = []
     for lab, i in seen.items():
         est = stored.get(lab)
         if est is None:
@@ -164,7 +169,11 @@ def calibration(run: dict[str, Any]) -> dict[str, Any] | None:
         hi = np.asarray(est["mean"]) + np.asarray(est["ci95"])
         inside += int(np.sum((fresh >= lo) & (fresh <= hi)))
         total += fresh.size
-    return {"inside": inside, "pairs": total, "share": inside / total if total else None}
+        n = est.get("episodes") or stored_n
+        coverage.append(calibrated_coverage(int(n), scores.shape[1]) if n and n >= 2 else None)
+    known = [c for c in coverage if c is not None]
+    expected = float(np.mean(known)) if known and len(known) == len(coverage) else None
+    return {"inside": inside, "pairs": total, "share": inside / total if total else None, "expected": expected}
 
 
 def summarise(results: list[dict[str, Any]], reference: str = REFERENCE) -> dict[str, Any]:
@@ -172,6 +181,12 @@ def summarise(results: list[dict[str, Any]], reference: str = REFERENCE) -> dict
     by_algo: dict[str, list[dict[str, Any]]] = {}
     for r in results:
         by_algo.setdefault(r["algorithm"], []).append(r)
+    # A run that reuses APO-MORL's archive (the utility rule) has that seed's certified estimates.
+    certified = {
+        r["seed"]: c["estimate_episodes"]
+        for r in by_algo.get(reference, [])
+        if (c := r.get("info", {}).get("certification")) and c.get("estimate_episodes")
+    }
     rows: dict[str, dict[str, Any]] = {}
     for algo, runs in sorted(by_algo.items()):
         hv = np.array([r["metrics"]["hypervolume"] for r in runs])
@@ -226,12 +241,15 @@ def summarise(results: list[dict[str, Any]], reference: str = REFERENCE) -> dict
                     else 1.0
                 )
         row["selection_ticks_mean"] = float(np.mean([r.get("selection_ticks", 0) for r in runs]))
-        cal = [c for r in runs if (c := calibration(r)) is not None and c["pairs"]]
+        cal = [c for r in runs if (c := calibration(r, certified.get(r["seed"]))) is not None and c["pairs"]]
         if cal:
+            pairs = sum(c["pairs"] for c in cal)
+            known = all(c.get("expected") is not None for c in cal)
             row["calibration"] = {
                 "inside": sum(c["inside"] for c in cal),
-                "pairs": sum(c["pairs"] for c in cal),
-                "share": sum(c["inside"] for c in cal) / sum(c["pairs"] for c in cal),
+                "pairs": pairs,
+                "share": sum(c["inside"] for c in cal) / pairs,
+                "expected": sum(c["expected"] * c["pairs"] for c in cal) / pairs if known else None,
             }
     tests: dict[str, dict[str, Any]] = {}
     if reference in rows:
@@ -495,7 +513,7 @@ def _versus_scripted_section(rows: dict[str, dict[str, Any]], order: list[str]) 
         "deployed policy. Selection ticks are what choosing the deployed policies cost, beside the training budget.",
         "",
         "| algorithm | runs | wins / ties / losses | mean utility | collisions / episodes | selection ticks | "
-        "calibration (test mean inside stored 95 % CI) |",
+        "calibration (test mean inside stored 95 % CI; share expected if perfectly calibrated) |",
         "|---|---|---|---|---|---|---|",
     ]
     for a in sorted(have, key=lambda a: -rows[a]["utility_mean"]):
@@ -504,6 +522,8 @@ def _versus_scripted_section(rows: dict[str, dict[str, Any]], order: list[str]) 
         wtl = f"{v['win']} / {v['tie']} / {v['loss']}" if v else "(baseline)"
         cal = r.get("calibration")
         cal_s = f"{cal['inside']}/{cal['pairs']} ({100 * cal['share']:.0f} %)" if cal else "-"
+        if cal and cal.get("expected") is not None:
+            cal_s += f"; expected {100 * cal['expected']:.0f} %"
         md.append(
             f"| {a} | {r['runs']} | {wtl} | {r['utility_mean']:.4f} | {r['collisions']} / "
             f"{r['evaluation_episodes']} | {r['selection_ticks_mean']:.0f} | {cal_s} |"

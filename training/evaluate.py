@@ -119,6 +119,22 @@ def ci95_halfwidth(samples: NDArray[np.float64]) -> NDArray[np.float64]:
     return np.asarray(t * samples.std(axis=0, ddof=1) / math.sqrt(n))
 
 
+def calibrated_coverage(stored_n: int, fresh_n: int) -> float:
+    """How often a fresh mean of `fresh_n` episodes falls inside a t-interval (95 %) from `stored_n`
+    episodes of the same policy when nothing is wrong: both means carry noise.
+
+    The difference of the two means over the stored sample's sd, scaled by sqrt(1/stored_n +
+    1/fresh_n), is t-distributed with stored_n - 1 degrees of freedom, and the interval's half width
+    is t * sd / sqrt(stored_n). So with 30 stored and 10 fresh episodes a perfectly calibrated
+    archive shows about 68 %, and the 90 % bar needs many fresh seeds (`apo-morl assess`: 100).
+    """
+    if stored_n < 2 or fresh_n < 1:
+        raise ValueError(f"needs at least 2 stored and 1 fresh episode, got {stored_n} and {fresh_n}")
+    t = float(stats.t.ppf(0.975, stored_n - 1))
+    z = t / math.sqrt(stored_n) / math.sqrt(1.0 / stored_n + 1.0 / fresh_n)
+    return float(2.0 * stats.t.cdf(z, stored_n - 1) - 1.0)
+
+
 KPI_KEYS = (
     "placements_per_hour",
     "cycle_time_s",

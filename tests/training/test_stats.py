@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from training.compare import bootstrap_ci, cohens_d, summarise
+from training.compare import bootstrap_ci, calibration, cohens_d, summarise
+from training.evaluate import calibrated_coverage
 
 
 def test_cohens_d_known_value() -> None:
@@ -19,6 +20,41 @@ def test_bootstrap_interval_brackets_the_estimate() -> None:
     a, b = rng.normal(1.0, 1.0, 30), rng.normal(0.0, 1.0, 30)
     lo, hi = bootstrap_ci(a, b, reps=2000)
     assert lo < cohens_d(a, b) < hi
+
+
+def _calibrated_run(rng: np.random.Generator, stored_n: int, fresh_n: int, entries: int) -> dict:
+    """Entries whose stored estimates and test episodes come from the same distribution."""
+    from training.evaluate import ci95_halfwidth
+
+    mu = rng.uniform(0.3, 0.9, size=(entries, 6))
+    stored, scores, labels = {}, [], []
+    for i in range(entries):
+        s = rng.normal(mu[i], 0.05, size=(stored_n, 6))
+        stored[f"e{i}"] = {"mean": s.mean(axis=0).tolist(), "ci95": ci95_halfwidth(s).tolist()}
+        scores.append(rng.normal(mu[i], 0.05, size=(fresh_n, 6)))
+        labels.append(f"e{i}")
+    info = {"stored_estimates": stored, "certification": {"estimate_episodes": stored_n}}
+    return {"info": info, "front": {"labels": labels, "scores": np.asarray(scores).tolist()}}
+
+
+def test_a_calibrated_archive_shows_the_expected_coverage_not_95_percent() -> None:
+    # 30 stored episodes against 10 fresh: both means are noisy, so about 68 % fall inside.
+    assert calibrated_coverage(30, 10) == pytest.approx(0.685, abs=0.005)
+    assert calibrated_coverage(10, 10) == pytest.approx(0.856, abs=0.005)
+    assert calibrated_coverage(30, 100) == pytest.approx(0.917, abs=0.005)
+    assert calibrated_coverage(30, 10**9) == pytest.approx(0.95, abs=1e-6)  # an exact fresh mean: the CI's own level
+    with pytest.raises(ValueError, match="at least 2 stored"):
+        calibrated_coverage(1, 10)
+    # Simulated, perfectly calibrated: the observed share matches the expectation.
+    cal = calibration(_calibrated_run(np.random.default_rng(1), 30, 10, entries=400))
+    assert cal is not None and cal["pairs"] == 2400
+    assert cal["expected"] == pytest.approx(calibrated_coverage(30, 10))
+    assert cal["share"] == pytest.approx(cal["expected"], abs=0.03)
+    # Without a stored episode count there is no expectation to print.
+    run = _calibrated_run(np.random.default_rng(2), 30, 10, entries=3)
+    del run["info"]["certification"]
+    cal = calibration(run)
+    assert cal is not None and cal["expected"] is None
 
 
 def _run(algo: str, seed: int, hv: float) -> dict:

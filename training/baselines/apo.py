@@ -88,9 +88,12 @@ def entry_label(i: int, e: dict[str, Any]) -> str:
     return f"entry{i}-s{e['snapshot']}-{e.get('label', '')}"
 
 
-def stored_estimates(entries: list[dict[str, Any]]) -> dict[str, dict[str, list[float]]]:
-    """Each entry's selection mean and 95 % CI, by evaluation label (for the calibration check)."""
-    return {entry_label(i, e): {"mean": e["mean"], "ci95": e["ci95"]} for i, e in enumerate(entries)}
+def stored_estimates(entries: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Each entry's selection mean, 95 % CI and episode count, by evaluation label (for the calibration check)."""
+    return {
+        entry_label(i, e): {"mean": e["mean"], "ci95": e["ci95"], "episodes": e.get("episodes")}
+        for i, e in enumerate(entries)
+    }
 
 
 def make_deploy(
