@@ -46,14 +46,14 @@ from sim_client.scripted import scripted_action
 from training.agent import ApoMorlAgent
 from training.certify import Certification, certify_rows
 from training.config import ApoMorlConfig
-from training.evaluate import archive_grid, hypervolume
+from training.evaluate import archive_grid, hypervolume, validation_preferences
 from training.nets import Actor
 from training.preferences import AdaptivePreferences, project_to_simplex_with_floor, sample_episode_weights
-from training.racing import Candidate, Episode, RacingArchive
+from training.racing import Candidate, Episode, RacingArchive, voronoi_cells
 from training.replay import PrioritizedReplay
 from training.seeds import CERTIFICATION_SEEDS, SELECTION_SEEDS, train_seed
 from training.selection_pool import EpisodeResult, PolicySpec, Rollout, SelectionPool, rollout_constant
-from training.setpoints import ScoreModel, best_for, candidate_pool, latin_hypercube, propose
+from training.setpoints import ScoreModel, best_for, best_in_cell, candidate_pool, latin_hypercube, propose
 
 log = logging.getLogger(__name__)
 
@@ -162,7 +162,8 @@ class ApoMorlTrainer:
         # Selection episodes (most of a run's ticks) run on `workers` processes.
         self.selection = SelectionPool(self.cell_config, workers)
         self.grid = archive_grid()
-        self.archive = RacingArchive(self.grid, SELECTION_SEEDS, cfg.archive_episodes, cfg.archive_screen)
+        cells = voronoi_cells(self.grid, validation_preferences(cfg.cell_check)) if cfg.cell_check else None
+        self.archive = RacingArchive(self.grid, SELECTION_SEEDS, cfg.archive_episodes, cfg.archive_screen, cells=cells)
         self.certify_seeds = CERTIFICATION_SEEDS[: cfg.certify_episodes]
         if cfg.certify_episodes and (
             cfg.certify_episodes > len(CERTIFICATION_SEEDS) or set(self.certify_seeds) & set(self.archive.seeds)
@@ -390,11 +391,22 @@ class ApoMorlTrainer:
             self.agent.update_critic_only(0.4)
         # Race the scripted set point and the model's best constant for each grid preference.
         chosen = [scripted_action().astype(np.float64)]
-        for x in pool.x[best_for(pool, self.grid, -cfg.setpoint_trust)]:
+        picks = list(best_for(pool, self.grid, -cfg.setpoint_trust))
+        if self.archive.cells is not None:
+            # And, per grid point, the best the model expects to stay above the scripted set point
+            # over the whole cell (the race's cell check): the centre's best often does not.
+            base = model.predict(chosen[0][None])[0][0]
+            for g, cell in enumerate(self.archive.cells):
+                i = best_in_cell(pool, self.grid[g], cell, base, -cfg.setpoint_trust)
+                if i is not None:
+                    picks.append(i)
+        for x in pool.x[picks]:
             if all(np.linalg.norm(x - c) > 1e-6 for c in chosen):
                 chosen.append(x)
         cands = [self._constant(x, "scripted" if i == 0 else f"setpoint{i}") for i, x in enumerate(chosen)]
         self._prefetch_screens([(c, None) for c in cands])
+        if self.archive.cells is not None:
+            self.archive.set_floor(cands[0], self._evaluate)
         for c in cands:
             self.archive.offer(c, self._evaluate)
         self._drop_prefetched()
@@ -609,6 +621,7 @@ class ApoMorlTrainer:
             "selection_ticks": self.selection_ticks,
             "selection_episodes": self.archive.episodes_run,
             "refused_for_collisions": self.archive.refused_collision,
+            "refused_by_cell_check": self.archive.refused_cell,
             "wall_s": s.wall_s,
             "grid": self.grid.tolist(),
             "archive": self.archive.to_dict(),

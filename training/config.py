@@ -94,6 +94,10 @@ class ApoMorlConfig:
     """selection episodes behind every stored estimate (common seeds for all candidates)."""
     archive_screen: int = 3
     """selection episodes after which a candidate behind the incumbent drops out."""
+    cell_check: int = 2048
+    """validation preferences (training.evaluate.validation_preferences) over which a grid point's
+    winner must be no worse than the scripted set point in its Voronoi cell (training.racing);
+    0 turns the check off."""
     certify_episodes: int = 30
     """held-out episodes (CERTIFICATION_SEEDS) screening each archive policy for collisions after
     the race (training.certify); 0 turns the certification off."""

@@ -74,6 +74,16 @@ def archive_grid() -> NDArray[np.float64]:
     return np.concatenate(rows)
 
 
+#: Seed of the validation preferences: not the evaluation's (11), so that no test preference
+#: takes part in choosing an archive entry.
+VALIDATION_PREFERENCE_SEED = 2027
+
+
+def validation_preferences(n: int = 2048) -> NDArray[np.float64]:
+    """Uniform draws on the simplex for selection (the racing's cell check), disjoint from the evaluation's."""
+    return np.asarray(np.random.default_rng(VALIDATION_PREFERENCE_SEED).dirichlet(np.ones(N_OBJECTIVES), size=n))
+
+
 @dataclass(frozen=True)
 class EvalProtocol:
     """How many preference points and episodes, and which seeds."""

@@ -13,7 +13,13 @@ numbers) and raced against the incumbent of each grid preference w:
    utility over all of them is higher by a paired one-sided t-test at level
    `alpha` (a mere higher mean let the luckiest of many RL snapshots in: one
    stored a safety score of 0.945 that fresh seeds put at 0.899);
-3. a candidate with a collision in any of its episodes is refused outright.
+3. a candidate with a collision in any of its episodes is refused outright;
+4. with `cells` and a floor (the scripted set point), the winner must also be no
+   worse than the floor, in mean utility on the same selection seeds, at every
+   validation preference of its grid point's Voronoi cell: the nearest-weights
+   rule serves the entry to the whole cell, not only to its centre. Without it
+   the safety-first corner's entry, which gives up energy, lost to the scripted
+   set point at a preference in that cell with 0.19 on energy (docs/training.md).
 
 A stored mean therefore always comes from `episodes` (default 10) episodes on
 the same seeds as every other entry's. Weight-blind candidates (constant set
@@ -90,6 +96,14 @@ class Elite:
         return mean_ci(self.measured.scores)
 
 
+def voronoi_cells(grid: Array, prefs: Array) -> list[Array]:
+    """For each grid row, itself and the rows of `prefs` nearest to it (Euclidean, as the nearest rule)."""
+    g = np.asarray(grid, dtype=np.float64)
+    p = np.asarray(prefs, dtype=np.float64)
+    owner = ((p[:, None, :] - g[None, :, :]) ** 2).sum(axis=2).argmin(axis=1)
+    return [np.vstack([g[i][None], p[owner == i]]) for i in range(len(g))]
+
+
 def mean_ci(scores: Array) -> tuple[Array, Array]:
     s = np.asarray(scores, dtype=np.float64)
     n = len(s)
@@ -102,17 +116,34 @@ class RacingArchive:
     """Per-grid-preference elites, raced on common selection seeds."""
 
     def __init__(
-        self, grid: Array, seeds: Sequence[int], episodes: int = 10, screen: int = 3, alpha: float = 0.05
+        self,
+        grid: Array,
+        seeds: Sequence[int],
+        episodes: int = 10,
+        screen: int = 3,
+        alpha: float = 0.05,
+        cells: Sequence[Array] | None = None,
     ) -> None:
         if not 1 <= screen <= episodes <= len(seeds):
             raise ValueError(f"need 1 <= screen ({screen}) <= episodes ({episodes}) <= len(seeds) ({len(seeds)})")
         self.grid = np.asarray(grid, dtype=np.float64)
         self.seeds = tuple(seeds[:episodes])
         self.episodes, self.screen, self.alpha = episodes, screen, alpha
+        if cells is not None and len(cells) != len(self.grid):
+            raise ValueError(f"{len(cells)} cells for {len(self.grid)} grid preferences")
+        self.cells = None if cells is None else [np.atleast_2d(np.asarray(c, dtype=np.float64)) for c in cells]
         self.elites: list[Elite | None] = [None] * len(self.grid)
         self._memo: dict[tuple[int, int | None], Measured] = {}
+        self.floor: Measured | None = None
         self.episodes_run = 0
         self.refused_collision = 0
+        self.refused_cell = 0
+
+    def set_floor(self, cand: Candidate, evaluate: Evaluator) -> None:
+        """Measure the floor policy (weight-blind) on every selection seed; winners must match it cell-wide."""
+        if not cand.weight_blind:
+            raise ValueError("the floor must be a weight-blind policy (a constant set point)")
+        self.floor = self._measure(cand, None, self.episodes, evaluate)
 
     def _measure(self, cand: Candidate, g: int | None, n: int, evaluate: Evaluator) -> Measured:
         """The candidate's first n selection episodes at this conditioning (cached)."""
@@ -147,9 +178,20 @@ class RacingArchive:
                 self.refused_collision += 1
                 return won
             if inc is None or self._better(m, inc.measured, w):
+                if not self.covers(m, g):
+                    self.refused_cell += 1
+                    continue
                 self.elites[g] = Elite(cand, m)
                 won.append(g)
         return won
+
+    def covers(self, m: Measured, g: int) -> bool:
+        """No validation preference of g's cell where m's mean utility is below the floor's (same seeds)."""
+        if self.cells is None or self.floor is None:
+            return True
+        n = self.episodes
+        gain = (m.scores[:n] - self.floor.scores[:n]).mean(axis=0)
+        return bool(np.all(self.cells[g] @ gain >= -1e-12))
 
     def _better(self, challenger: Measured, incumbent: Measured, w: Array) -> bool:
         """Challenger's utility significantly above the incumbent's, paired by selection seed."""

@@ -114,6 +114,18 @@ def best_for(pool: Pool, prefs: Array, kappa: float) -> NDArray[np.int64]:
     return np.asarray(np.argmax(value, axis=1), dtype=np.int64)
 
 
+def best_in_cell(pool: Pool, w: Array, cell: Array, base: Array, kappa: float) -> int | None:
+    """Index of argmax w . mean + kappa * sd_w among the pool points the model puts no lower than
+    `base` (predicted scores of the floor) at every preference of `cell`; None if none is."""
+    wv = np.asarray(w, dtype=np.float64)
+    gain = np.asarray(cell, dtype=np.float64) @ (pool.mean - np.asarray(base, dtype=np.float64)).T  # (cell, pool)
+    ok = np.flatnonzero(gain.min(axis=0) >= 0.0)
+    if len(ok) == 0:
+        return None
+    value = pool.mean[ok] @ wv + kappa * np.sqrt((pool.sd[ok] ** 2) @ (wv * wv))
+    return int(ok[int(np.argmax(value))])
+
+
 def propose(pool: Pool, prefs: Array, kappa: float, min_dist: float = 0.1) -> Array:
     """One new set point per preference (by the UCB), none within min_dist of another of the batch."""
     w = np.atleast_2d(np.asarray(prefs, dtype=np.float64))

@@ -5,8 +5,9 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
+import pytest
 
-from training.racing import Candidate, Episode, RacingArchive
+from training.racing import Candidate, Episode, RacingArchive, voronoi_cells
 
 GRID = np.array([[0.75] + [0.05] * 5, [1 / 6] * 6])
 SEEDS = tuple(range(20))
@@ -96,3 +97,53 @@ def test_entries_carry_mean_ci_and_per_seed_scores() -> None:
     assert row["episodes"] == 10 and len(row["scores"]) == 10 and row["seeds"] == list(SEEDS[:10])
     assert np.all(np.array(row["ci95"]) > 0)
     np.testing.assert_allclose(row["mean"], np.mean(row["scores"], axis=0))
+
+
+CORNER_AND_EQUAL = np.array([[0.05] * 5 + [0.75], [1 / 6] * 6])
+#: Preference 7 of the evaluation: in the safety corner's cell, with 0.19 on energy.
+PREF7 = np.array([0.04, 0.09, 0.19, 0.01, 0.02, 0.65])
+
+
+def _vec(**kw: float) -> np.ndarray:
+    names = ("throughput", "cycle_time", "energy", "precision", "wear", "safety")
+    return np.array([kw.get(n, 0.5) for n in names])
+
+
+def test_voronoi_cells_split_the_preferences_by_nearest_grid_point() -> None:
+    prefs = np.random.default_rng(0).dirichlet(np.ones(6), 500)
+    cells = voronoi_cells(CORNER_AND_EQUAL, np.vstack([prefs, PREF7]))
+    assert sum(len(c) for c in cells) == 501 + 2
+    for g, cell in enumerate(cells):
+        assert np.allclose(cell[0], CORNER_AND_EQUAL[g])  # the centre is in its own cell
+        d = ((cell[1:, None, :] - CORNER_AND_EQUAL[None]) ** 2).sum(axis=2)
+        assert (d.argmin(axis=1) == g).all()
+    assert any(np.allclose(row, PREF7) for row in cells[0])
+
+
+def test_the_cell_check_refuses_a_corner_winner_that_loses_inside_its_cell() -> None:
+    # Snapshot 2 buys safety with energy: better than the scripted set point (1) at the
+    # corner's own weights, worse at PREF7 in the same cell. Snapshot 3 gains less but
+    # nowhere loses.
+    means = {1: _vec(), 2: _vec(safety=0.6, energy=0.1), 3: _vec(safety=0.55)}
+    w = CORNER_AND_EQUAL[0]
+    assert (means[2] - means[1]) @ w > 0 > (means[2] - means[1]) @ PREF7
+    cells = voronoi_cells(CORNER_AND_EQUAL, PREF7[None])
+
+    plain = RacingArchive(CORNER_AND_EQUAL, SEEDS, episodes=10, screen=3)
+    plain.offer(Candidate(1, weight_blind=True), Fake(means))
+    assert 0 in plain.offer(Candidate(2, weight_blind=True), Fake(means))
+
+    fake = Fake(means)
+    checked = RacingArchive(CORNER_AND_EQUAL, SEEDS, episodes=10, screen=3, cells=cells)
+    checked.set_floor(Candidate(1, weight_blind=True), fake)
+    checked.offer(Candidate(1, weight_blind=True), fake)
+    assert 0 not in checked.offer(Candidate(2, weight_blind=True), fake)
+    assert checked.refused_cell >= 1
+    assert 0 in checked.offer(Candidate(3, weight_blind=True), fake)
+    assert checked.elites[0] is not None and checked.elites[0].candidate.snapshot == 3
+
+
+def test_the_floor_must_ignore_the_weights() -> None:
+    arch = RacingArchive(CORNER_AND_EQUAL, SEEDS, cells=voronoi_cells(CORNER_AND_EQUAL, PREF7[None]))
+    with pytest.raises(ValueError, match="weight-blind"):
+        arch.set_floor(Candidate(1, weight_blind=False), Fake({1: _vec()}))

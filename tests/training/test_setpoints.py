@@ -4,7 +4,16 @@ from __future__ import annotations
 
 import numpy as np
 
-from training.setpoints import GaussianProcess, ScoreModel, best_for, candidate_pool, latin_hypercube, propose
+from training.setpoints import (
+    GaussianProcess,
+    Pool,
+    ScoreModel,
+    best_for,
+    best_in_cell,
+    candidate_pool,
+    latin_hypercube,
+    propose,
+)
 
 
 def _truth(x: np.ndarray) -> np.ndarray:
@@ -52,3 +61,15 @@ def test_proposals_are_distinct() -> None:
     assert len(props) == 4
     d = np.linalg.norm(props[:, None] - props[None], axis=-1)
     assert d[np.triu_indices(4, 1)].min() >= 0.1
+
+
+def test_best_in_cell_keeps_only_points_no_worse_than_the_floor_across_the_cell() -> None:
+    # Three set points: the floor, one that buys objective 5 with objective 2, one that gains a little on 5.
+    mean = np.array([[0.5] * 6, [0.5, 0.5, 0.1, 0.5, 0.5, 0.6], [0.5] * 5 + [0.55]])
+    pool = Pool(np.zeros((3, 2)), mean, np.zeros((3, 6)))
+    centre = np.array([0.05] * 5 + [0.75])
+    edge = np.array([0.04, 0.09, 0.19, 0.01, 0.02, 0.65])
+    assert best_for(pool, centre[None], 0.0)[0] == 1  # the centre alone prefers the trade
+    assert best_in_cell(pool, centre, np.vstack([centre, edge]), mean[0], 0.0) == 2
+    # A floor nothing reaches everywhere: none.
+    assert best_in_cell(pool, centre, np.vstack([centre, edge]), np.full(6, 0.9), 0.0) is None
