@@ -472,6 +472,11 @@ async def _collector(client: httpx.AsyncClient, start_tick: int, until: float, l
             return last
 
 
+def policy_file_sizes(archive: Path) -> dict[str, int]:
+    """Bytes of each ONNX file of an archive directory, keyed as the manifest names files."""
+    return {p.relative_to(archive).as_posix(): p.stat().st_size for p in archive.rglob("*.onnx")}
+
+
 def pick_targets(entries: list[dict[str, Any]], sizes: dict[str, int]) -> list[dict[str, Any]]:
     """Four entries, of distinct policy files where the archive has them, the largest file first.
 
@@ -643,7 +648,7 @@ async def run(cfg: BenchConfig) -> dict[str, Any]:
     archive = cfg.archive or (DEFAULT_ARCHIVE if cfg.url is None else None)
     inference = inference_bench(archive, cfg.inference_calls) if archive is not None else None
     # Keyed as the manifest names files (relative to the archive); a remote service's archive is unknown here.
-    sizes = {p.relative_to(archive).as_posix(): p.stat().st_size for p in archive.rglob("*.onnx")} if archive else {}
+    sizes = policy_file_sizes(archive) if archive else {}
     if cfg.url is None:
         async with local_service(cfg.archive) as (url, endpoint, _pid):
             load, before, after = await run_load(cfg, url, endpoint, sizes)

@@ -42,7 +42,7 @@ from typing import Any
 import httpx
 import numpy as np
 
-from service.bench import NS_URI, free_port, local_service, machine, pick_targets, summarise
+from service.bench import NS_URI, free_port, local_service, machine, pick_targets, policy_file_sizes, summarise
 from sim_client.layout import OBJECTIVES
 
 OPERATOR = {"Authorization": "Bearer dev-operator"}
@@ -286,8 +286,7 @@ async def big_bodies(url: str, until: float, phase: Phase) -> None:
 async def _heaviest_first(c: httpx.AsyncClient, url: str, archive: Path) -> list[list[float]]:
     """The weights of two entries: the largest policy file's and one of another file."""
     entries = (await c.get(f"{url}/api/v1/policies", headers=VIEWER)).json()["entries"]
-    sizes = {p.relative_to(archive).as_posix(): p.stat().st_size for p in archive.rglob("*.onnx")}
-    return [[e["weights"][o] for o in OBJECTIVES] for e in pick_targets(entries, sizes)[:2]]
+    return [[e["weights"][o] for o in OBJECTIVES] for e in pick_targets(entries, policy_file_sizes(archive))[:2]]
 
 
 async def run(seconds: float, archive: Path | None) -> dict[str, Any]:

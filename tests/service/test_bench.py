@@ -11,7 +11,16 @@ import numpy as np
 import onnxruntime as ort
 import pytest
 
-from service.bench import Load, _graph_program, _numpy_forward, format_table, inference_by_file, pick_targets, summarise
+from service.bench import (
+    Load,
+    _graph_program,
+    _numpy_forward,
+    format_table,
+    inference_by_file,
+    pick_targets,
+    policy_file_sizes,
+    summarise,
+)
 from tests.service.conftest import make_archive
 
 DEFAULT_ARCHIVE = Path(__file__).resolve().parents[2] / "policy_store" / "default_archive"
@@ -79,6 +88,14 @@ def test_switch_targets_put_the_largest_policy_file_in_the_loop() -> None:
     assert [e["id"] for e in pick_targets(two, {})] == ["e0", "e1", "e2", "e3"]
     with pytest.raises(RuntimeError, match="at least 4 entries"):
         pick_targets(two[:3], {})
+
+
+def test_file_sizes_are_keyed_as_the_manifest_names_files() -> None:
+    manifest = json.loads((DEFAULT_ARCHIVE / "manifest.json").read_text())
+    files = {e["file"] for e in manifest["entries"]}
+    sizes = policy_file_sizes(DEFAULT_ARCHIVE)
+    assert files <= set(sizes)
+    assert all(sizes[f] == (DEFAULT_ARCHIVE / f).stat().st_size > 0 for f in files)
 
 
 def test_in_loop_inference_is_split_by_the_entry_that_ran_each_tick() -> None:
