@@ -38,8 +38,11 @@ lint: $(VENV)/.full
 typecheck: $(VENV)/.full
 	$(BIN)/mypy
 
+# Two workers (the 2-core edge box this is planned for; PYTEST_WORKERS=0 runs in one process).
+# A test file stays on one worker: module fixtures (a running service) start once.
+PYTEST_WORKERS ?= 2
 pytest: $(VENV)/.full
-	$(BIN)/pytest -q --durations=15
+	$(BIN)/pytest -q --durations=15 -n $(PYTEST_WORKERS) --dist loadfile
 
 # Train (the race, then the certification on held-out seeds: training/certify.py), export,
 # then judge the archive on fresh seeds as deployed (calibration, variance split,
