@@ -6,7 +6,9 @@ runs the scripted set point and each distinct policy of an exported archive
 own weights) on consecutive seeds, records every placement's part kind and its
 position and pose errors, and reports the policy / seed / residual split of the
 precision score under several definitions (docs/objectives.md). Use a retired
-seed block: the study is not a calibration.
+seed block: the study is not a calibration. `--no-camera-noise` runs the same
+episodes with the camera's position and yaw noise at zero (the archive is still
+checked against today's cell), to see how much of the split the noise makes.
 """
 
 from __future__ import annotations
@@ -64,7 +66,7 @@ def seed_shares(table: Sequence[Sequence[Episode]], worst_mm: float) -> dict[str
     return out
 
 
-def _placements(archive: str, entry_id: str, seeds: Sequence[int]) -> list[Episode]:
+def _placements(archive: str, entry_id: str, seeds: Sequence[int], camera_noise: bool = True) -> list[Episode]:
     from policy_store import PolicyStore
     from sim_client.cell import Cell
     from sim_client.config import CellConfig
@@ -73,7 +75,7 @@ def _placements(archive: str, entry_id: str, seeds: Sequence[int]) -> list[Episo
     from sim_client.scripted import scripted_action
     from training.baselines.evolutionary import FixedAction
 
-    cell = Cell(CellConfig())
+    cell = Cell(CellConfig() if camera_noise else CellConfig(sensor_noise=0.0, yaw_noise_deg=0.0))
     policy: Any
     if entry_id == "scripted":
         policy, weights = FixedAction(scripted_action()), np.full(len(OBJECTIVES), 1.0 / len(OBJECTIVES))
@@ -90,7 +92,7 @@ def _placements(archive: str, entry_id: str, seeds: Sequence[int]) -> list[Episo
     return episodes
 
 
-def study(archive: Path, seeds: Sequence[int], workers: int = 2) -> dict[str, Any]:
+def study(archive: Path, seeds: Sequence[int], workers: int = 2, camera_noise: bool = True) -> dict[str, Any]:
     """Placements of the scripted set point and the archive's distinct policies on `seeds`, and the splits."""
     from policy_store import PolicyStore
     from sim_client.config import CellConfig
@@ -105,7 +107,8 @@ def study(archive: Path, seeds: Sequence[int], workers: int = 2) -> dict[str, An
             seen.add(key)
             ids.append(e.id)
     with ProcessPoolExecutor(max_workers=workers) as pool:
-        table = list(pool.map(_placements, [str(archive)] * len(ids), ids, [list(seeds)] * len(ids)))
+        n = len(ids)
+        table = list(pool.map(_placements, [str(archive)] * n, ids, [list(seeds)] * n, [camera_noise] * n))
     flat = [ep for row in table for ep in row]
     kinds = kind_means(flat)
     counts = {k: sorted({sum(p.kind == k for p in ep) for ep in flat}) for k in kinds}
@@ -113,6 +116,7 @@ def study(archive: Path, seeds: Sequence[int], workers: int = 2) -> dict[str, An
         "archive": str(archive),
         "policies": ids,
         "seeds": list(seeds),
+        "camera_noise": camera_noise,
         "pose_error_by_kind_mm": kinds,
         "placements_per_episode_by_kind": counts,
         "seed_share": seed_shares(table, CellConfig().scales.precision_worst),
@@ -125,9 +129,10 @@ def main(argv: Sequence[str] | None = None) -> None:
     ap.add_argument("--first", type=int, default=72_000, help="first seed (default: the retired 72 000 block)")
     ap.add_argument("--seeds", type=int, default=40)
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--no-camera-noise", action="store_true", help="the camera's position and yaw noise at zero")
     ap.add_argument("--out", type=Path, help="write the report here as JSON")
     args = ap.parse_args(argv)
-    report = study(args.archive, range(args.first, args.first + args.seeds), args.workers)
+    report = study(args.archive, range(args.first, args.first + args.seeds), args.workers, not args.no_camera_noise)
     text = json.dumps(report, indent=2)
     if args.out:
         args.out.write_text(text + "\n")

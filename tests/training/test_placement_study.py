@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -45,3 +47,15 @@ def test_a_seed_that_is_bad_for_every_policy_shows_in_the_seed_share() -> None:
     shares = seed_shares(table, worst_mm=8.0)["mean pose error (the score)"]
     assert shares["seed"] == pytest.approx(12 / 13.5) and shares["policy"] == pytest.approx(1.5 / 13.5)
     assert shares["residual"] == pytest.approx(0.0, abs=1e-12)
+
+
+def test_without_camera_noise_the_same_episode_places_differently() -> None:
+    from training.placement_study import _placements
+
+    archive = str(Path(__file__).resolve().parents[2] / "policy_store" / "default_archive")
+    noisy = _placements(archive, "scripted", [73_000])[0]
+    clean = _placements(archive, "scripted", [73_000], camera_noise=False)[0]
+    assert len(noisy) >= 10 and len(clean) >= 10
+    # The noise moves where the parts end up; the noise-free camera is no less precise on average.
+    assert [p.pose_mm for p in clean] != [p.pose_mm for p in noisy]
+    assert np.mean([p.pose_mm for p in clean]) < np.mean([p.pose_mm for p in noisy]) + 0.2
