@@ -97,10 +97,14 @@ class Elite:
 
 
 def voronoi_cells(grid: Array, prefs: Array) -> list[Array]:
-    """For each grid row, itself and the rows of `prefs` nearest to it (Euclidean, as the nearest rule)."""
+    """For each grid row, itself and the rows of `prefs` that the policy store's nearest rule sends to it."""
+    from policy_store.selection import Selector
+
     g = np.asarray(grid, dtype=np.float64)
     p = np.asarray(prefs, dtype=np.float64)
-    owner = ((p[:, None, :] - g[None, :, :]) ** 2).sum(axis=2).argmin(axis=1)
+    # Ids that sort in grid order, and equal means: ties go to the lower grid index.
+    sel = Selector([f"g{i:04d}" for i in range(len(g))], g, np.zeros_like(g))
+    owner = np.array([sel.nearest(row) for row in p], dtype=np.int64)
     return [np.vstack([g[i][None], p[owner == i]]) for i in range(len(g))]
 
 

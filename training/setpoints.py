@@ -117,13 +117,11 @@ def best_for(pool: Pool, prefs: Array, kappa: float) -> NDArray[np.int64]:
 def best_in_cell(pool: Pool, w: Array, cell: Array, base: Array, kappa: float) -> int | None:
     """Index of argmax w . mean + kappa * sd_w among the pool points the model puts no lower than
     `base` (predicted scores of the floor) at every preference of `cell`; None if none is."""
-    wv = np.asarray(w, dtype=np.float64)
     gain = np.asarray(cell, dtype=np.float64) @ (pool.mean - np.asarray(base, dtype=np.float64)).T  # (cell, pool)
     ok = np.flatnonzero(gain.min(axis=0) >= 0.0)
     if len(ok) == 0:
         return None
-    value = pool.mean[ok] @ wv + kappa * np.sqrt((pool.sd[ok] ** 2) @ (wv * wv))
-    return int(ok[int(np.argmax(value))])
+    return int(ok[best_for(Pool(pool.x[ok], pool.mean[ok], pool.sd[ok]), w, kappa)[0]])
 
 
 def propose(pool: Pool, prefs: Array, kappa: float, min_dist: float = 0.1) -> Array:
