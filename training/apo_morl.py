@@ -161,7 +161,7 @@ class ApoMorlTrainer:
         self.env = SortingCellEnv(self.cell_config)
         # Selection episodes (most of a run's ticks) run on `workers` processes.
         self.selection = SelectionPool(self.cell_config, workers)
-        self.grid = archive_grid()
+        self.grid = archive_grid(cfg.grid)
         cells = voronoi_cells(self.grid, validation_preferences(cfg.cell_check)) if cfg.cell_check else None
         self.archive = RacingArchive(self.grid, SELECTION_SEEDS, cfg.archive_episodes, cfg.archive_screen, cells=cells)
         self.certify_seeds = CERTIFICATION_SEEDS[: cfg.certify_episodes]

@@ -9,6 +9,8 @@ from training.preferences import A2Rule
 from training.seeds import CERTIFICATION_ESTIMATE
 
 Budget = Literal["smoke", "small", "full"]
+#: training.evaluate.archive_grid's kinds.
+ArchiveGrid = Literal["full", "coarse"]
 
 #: Environment-step budgets (20 Hz control ticks) shared by every algorithm.
 BUDGET_TICKS: dict[str, int] = {"smoke": 3_000, "small": 60_000, "full": 260_000}
@@ -86,6 +88,9 @@ class ApoMorlConfig:
     """probability an episode uses the A2-adapted weights rather than a uniform draw."""
     a2: A2Rule = field(default_factory=A2Rule)
     """the preference adaptation rule."""
+    grid: ArchiveGrid = "full"
+    """the archive's grid preferences (training.evaluate.archive_grid): "full" (28) or "coarse"
+    (7: the smoke budget's)."""
     archive_every: int = 20
     """RL episodes between archive rounds (and checkpoints)."""
     archive_round: int = 7

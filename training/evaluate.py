@@ -30,6 +30,7 @@ from sim_client.cell import Cell
 from sim_client.config import CellConfig
 from sim_client.control import DeployedPolicy
 from sim_client.layout import N_OBJECTIVES
+from training.config import ArchiveGrid
 from training.interface import Deployment, Policy
 from training.pareto import non_dominated
 from training.seeds import TEST_SEEDS
@@ -57,7 +58,7 @@ def evaluation_preferences(n: int = 15) -> NDArray[np.float64]:
     return np.asarray(rows / rows.sum(axis=1, keepdims=True))
 
 
-def archive_grid() -> NDArray[np.float64]:
+def archive_grid(kind: ArchiveGrid = "full") -> NDArray[np.float64]:
     """APO-MORL's archive preferences (28): one objective first at 0.75 and at 0.5, equal weights,
     and every pair of objectives first (0.4 each); every weight at least 0.05.
 
@@ -65,7 +66,14 @@ def archive_grid() -> NDArray[np.float64]:
     absurd policy (the slowest there is, for "safety only"), which the
     nearest-weights rule then serves to preferences near that edge. Not the
     evaluation's random draws: these fill the simplex between them.
+
+    "coarse" keeps the first seven (one objective first at 0.75, and equal weights): the
+    smoke budget's grid, which runs every code path of the race at a quarter of its cost.
     """
+    if kind == "coarse":
+        return np.concatenate([focus_preferences(0.75), np.full((1, N_OBJECTIVES), 1.0 / N_OBJECTIVES)])
+    if kind != "full":
+        raise ValueError(f"unknown archive grid {kind!r}; available: full, coarse")
     rows = [focus_preferences(0.75), focus_preferences(0.5), np.full((1, N_OBJECTIVES), 1.0 / N_OBJECTIVES)]
     for i, j in itertools.combinations(range(N_OBJECTIVES), 2):
         w = np.full(N_OBJECTIVES, 0.05)

@@ -25,3 +25,10 @@ def test_an_unknown_field_is_refused_by_name(tmp_path: Path) -> None:
     with pytest.raises(typer.BadParameter, match="KEY=VALUE"):
         parse_overrides(["updates_per_decision4"])
     assert parse_overrides(["updates_per_decision = 4"]) == {"updates_per_decision": "4"}
+
+
+def test_a_choice_field_takes_only_its_choices(tmp_path: Path) -> None:
+    cfg = config_for(TrainRequest("apo-morl", 0, 60_000, tmp_path, overrides={"grid": "coarse"}))
+    assert cfg.grid == "coarse"
+    with pytest.raises(ValueError, match="'grid' is one of full, coarse; got 'fine'"):
+        config_for(TrainRequest("apo-morl", 0, 60_000, tmp_path, overrides={"grid": "fine"}))

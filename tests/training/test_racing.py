@@ -147,3 +147,22 @@ def test_the_floor_must_ignore_the_weights() -> None:
     arch = RacingArchive(CORNER_AND_EQUAL, SEEDS, cells=voronoi_cells(CORNER_AND_EQUAL, PREF7[None]))
     with pytest.raises(ValueError, match="weight-blind"):
         arch.set_floor(Candidate(1, weight_blind=False), Fake({1: _vec()}))
+
+
+def test_cells_must_match_the_grid_one_to_one() -> None:
+    with pytest.raises(ValueError, match="1 cells for 2 grid preferences"):
+        RacingArchive(CORNER_AND_EQUAL, SEEDS, cells=[PREF7[None]])
+
+
+def test_the_coarse_grid_is_the_full_grids_first_seven_and_splits_the_simplex() -> None:
+    from training.evaluate import archive_grid, validation_preferences
+
+    full, coarse = archive_grid(), archive_grid("coarse")
+    assert full.shape == (28, 6) and coarse.shape == (7, 6)
+    np.testing.assert_allclose(coarse[:6], full[:6])
+    np.testing.assert_allclose(coarse[6], np.full(6, 1 / 6))
+    cells = voronoi_cells(coarse, validation_preferences(512))
+    # Each cell holds its grid point and at least one preference; together they hold all 512.
+    assert sum(len(c) - 1 for c in cells) == 512 and all(len(c) > 1 for c in cells)
+    with pytest.raises(ValueError, match="unknown archive grid 'fine'"):
+        archive_grid("fine")  # type: ignore[arg-type]

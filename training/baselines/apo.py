@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 from collections.abc import Callable
 from dataclasses import fields
-from typing import Any
+from typing import Any, get_args, get_type_hints
 
 import numpy as np
 import torch
@@ -30,6 +30,8 @@ def config_for(req: TrainRequest) -> ApoMorlConfig:
     if req.episodes is None and req.ticks <= 5_000:
         # Smoke budgets: exercise every code path in seconds.
         cfg.archive_episodes, cfg.archive_screen, cfg.archive_every = 2, 1, 1
+        # The coarse grid (7), offered 3 at a time: rotation, full final round and cells all run.
+        cfg.grid, cfg.archive_round = "coarse", 3
         cfg.setpoint_initial, cfg.setpoint_batch, cfg.distill_steps, cfg.critic_warmup = 2, 2, 50, 20
         cfg.certify_episodes, cfg.certify_estimate = 2, 2
     return apply_overrides(cfg, req.overrides)
@@ -43,6 +45,9 @@ def apply_overrides(cfg: ApoMorlConfig, overrides: dict[str, Any]) -> ApoMorlCon
         current = getattr(cfg, key)
         if isinstance(current, bool) or not isinstance(current, int | float | str):
             raise ValueError(f"config field {key!r} is not a number or a string; it cannot be overridden")
+        choices = get_args(get_type_hints(type(cfg))[key]) if isinstance(current, str) else ()
+        if choices and value not in choices:
+            raise ValueError(f"config field {key!r} is one of {', '.join(map(str, choices))}; got {value!r}")
         setattr(cfg, key, type(current)(value))
     return cfg
 
