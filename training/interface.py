@@ -48,6 +48,13 @@ class TrainRequest:
     #: depend on it). A comparison runs its trainings in parallel and keeps 1.
     workers: int = 1
 
+    #: Tick budgets up to this are smoke runs: every code path, at a fraction of the cost.
+    SMOKE_TICKS = 5_000
+
+    @property
+    def is_smoke(self) -> bool:
+        return self.episodes is None and self.ticks <= self.SMOKE_TICKS
+
 
 @dataclass
 class Trained:

@@ -32,3 +32,13 @@ def test_a_choice_field_takes_only_its_choices(tmp_path: Path) -> None:
     assert cfg.grid == "coarse"
     with pytest.raises(ValueError, match="'grid' is one of full, coarse; got 'fine'"):
         config_for(TrainRequest("apo-morl", 0, 60_000, tmp_path, overrides={"grid": "fine"}))
+
+
+def test_only_a_tick_budget_up_to_5000_is_a_smoke_run(tmp_path: Path) -> None:
+    assert TrainRequest("nsga2", 0, 3_000, tmp_path).is_smoke
+    assert TrainRequest("nsga2", 0, 5_000, tmp_path).is_smoke
+    assert not TrainRequest("nsga2", 0, 5_001, tmp_path).is_smoke
+    # An episode cap is an experiment, not a smoke run, whatever the ticks.
+    assert not TrainRequest("apo-morl", 0, 3_000, tmp_path, episodes=2).is_smoke
+    assert config_for(TrainRequest("apo-morl", 0, 3_000, tmp_path)).grid == "coarse"
+    assert config_for(TrainRequest("apo-morl", 0, 60_000, tmp_path)).grid == "full"

@@ -27,7 +27,7 @@ def config_for(req: TrainRequest) -> ApoMorlConfig:
     expected = min(episodes, max(1, req.ticks // per_episode)) if req.episodes is None else episodes
     rl_episodes = max(1, round((1.0 - cfg.setpoint_fraction) * expected))
     cfg.archive_every = max(2, min(20, rl_episodes // 4))
-    if req.episodes is None and req.ticks <= 5_000:
+    if req.is_smoke:
         # Smoke budgets: exercise every code path in seconds.
         cfg.archive_episodes, cfg.archive_screen, cfg.archive_every = 2, 1, 1
         # The coarse grid (7), offered 3 at a time: rotation, full final round and cells all run.

@@ -129,7 +129,8 @@ def train(req: TrainRequest, name: str) -> Trained:
     wall = time.perf_counter() - t0
     xs = np.atleast_2d(res.X)
     train_scores = 1.0 - np.atleast_2d(res.F)
-    selected, scores, selection_ticks, dropped = select(xs, cell)
+    # Smoke runs re-run the front on 2 selection seeds, not 10: the same path, a fifth of the cost.
+    selected, scores, selection_ticks, dropped = select(xs, cell, 2 if req.is_smoke else SELECTION_EPISODES)
     policies = [FixedAction(x) for x in selected]
     np.savez(req.out_dir / f"{name}_front.npz", x=xs, train_scores=train_scores, selected=selected, scores=scores)
     if not policies:
@@ -156,18 +157,20 @@ def train(req: TrainRequest, name: str) -> Trained:
     )
 
 
-def select(xs: NDArray[np.float64], cell: Cell) -> tuple[NDArray[np.float64], NDArray[np.float64], int, int]:
+def select(
+    xs: NDArray[np.float64], cell: Cell, episodes: int = SELECTION_EPISODES
+) -> tuple[NDArray[np.float64], NDArray[np.float64], int, int]:
     """The final individuals re-run on the selection seeds: (kept set points, their mean scores, ticks, dropped)."""
     kept, means, ticks, dropped = [], [], 0, 0
-    seeds = SELECTION_SEEDS[:SELECTION_EPISODES]
+    seeds = SELECTION_SEEDS[:episodes]
     for x in xs:
-        episodes = run_episodes(FixedAction(x), EQUAL, seeds, cell)
-        ticks += sum(int(k["time_s"] / cell.cfg.ctrl_dt + 0.5) for _, k in episodes)
-        if any(k["collisions"] for _, k in episodes):
+        runs = run_episodes(FixedAction(x), EQUAL, seeds, cell)
+        ticks += sum(int(k["time_s"] / cell.cfg.ctrl_dt + 0.5) for _, k in runs)
+        if any(k["collisions"] for _, k in runs):
             dropped += 1
             continue
         kept.append(x)
-        means.append(np.mean([s for s, _ in episodes], axis=0))
+        means.append(np.mean([s for s, _ in runs], axis=0))
     d = xs.shape[1] if xs.ndim == 2 else ACTION.size
     return (
         np.array(kept).reshape(-1, d),
