@@ -101,6 +101,8 @@ class TrainState:
     hv_curve: list[dict[str, float]] = field(default_factory=list)
     rounds: int = 0
     next_snapshot: int = 1
+    #: The final round (the actor offered at every grid point) has run: a resumed run skips it.
+    final_round: bool = False
 
 
 class NStep:
@@ -216,6 +218,7 @@ class ApoMorlTrainer:
             "constants": self._constants,
             "selection_ticks": self.selection_ticks,
             "rng": self.rng.bit_generator.state,
+            "certification": self.certification,
         }
         tmp = self.checkpoint_path.with_suffix(".tmp")
         torch.save(payload, tmp)
@@ -240,6 +243,9 @@ class ApoMorlTrainer:
         self._constants = payload["constants"]
         self.selection_ticks = payload["selection_ticks"]
         self.rng.bit_generator.state = payload["rng"]
+        # Checkpoints written before these two were kept: the final round and certification run again.
+        self.state.final_round = getattr(self.state, "final_round", False)
+        self.certification = payload.get("certification")
         log.info("resumed from episode %d (%d ticks, stage %d)", self.state.episode, self.state.ticks, self.state.stage)
 
     # --- the archive -------------------------------------------------------------
@@ -556,9 +562,13 @@ class ApoMorlTrainer:
                 )
             if s.stage == 1:
                 self._stage2()
-            self.offer_actor(range(len(self.grid)))
-            self.save_checkpoint()
-            if cfg.certify_episodes:
+            # A resumed finished run goes straight to its outputs: the final round and the
+            # certification are deterministic, and running them again costs half an hour.
+            if not s.final_round:
+                self.offer_actor(range(len(self.grid)))
+                s.final_round = True
+                self.save_checkpoint()
+            if cfg.certify_episodes and self.certification is None:
                 self.certify(progress)
             s.wall_s = time.perf_counter() - t_start
             self.save_checkpoint()
