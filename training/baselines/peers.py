@@ -113,7 +113,9 @@ def train(req: TrainRequest, name: str) -> Trained:
                 eval_env=eval_env,
                 ref_point=ref_point,
                 weight_selection_algo="gpi-ls",
-                timesteps_per_iter=max(1, steps // 4),
+                # Each iteration ends in a corner-weight evaluation whose cost grows with the CCS:
+                # smoke runs stop after 2 iterations (those evaluations were 81 % of the run at 4).
+                timesteps_per_iter=max(1, steps // (2 if req.is_smoke else 4)),
                 num_eval_episodes_for_front=1,
                 checkpoints=False,
             )
