@@ -25,6 +25,7 @@ from scipy import stats
 
 from sim_client.layout import OBJECTIVES
 from training.algorithms import DEPENDS
+from training.bars import RULES, judge, markdown
 from training.evaluate import calibrated_coverage
 from training.paired import ALPHA, paired_verdict
 from training.runs import rescore, run_one
@@ -324,6 +325,7 @@ def write_tables(summary: dict[str, Any], out_dir: Path, header: dict[str, Any])
         f"Machine: {header['machine']}  ",
         f"Generated: {header['generated']}  ",
         f"Wall time: {header['wall_s'] / 60:.1f} min",
+        *_bars_section(summary),
         "",
         "## Hypervolume (normalised objective space, origin reference; higher is better)",
         "",
@@ -490,6 +492,7 @@ def compare(
         "overrides": dict(overrides or {}),
     }
     summary["header"] = header
+    summary["bars"] = [b.to_dict() for b in judge(summary)]
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
     write_tables(summary, out_dir, header)
     from training.plots import write_plots
@@ -547,3 +550,19 @@ def _versus_scripted_section(rows: dict[str, dict[str, Any]], order: list[str]) 
                 cells.append(f"{q['diff']:+.4f} ({q['p']:.3f}){mark}")
             md.append(f"| {p} | " + " | ".join(cells) + " |")
     return md
+
+
+def _bars_section(summary: dict[str, Any]) -> list[str]:
+    """Issue 11's bars, met or missed, when an APO-MORL rule is in the comparison (training.bars)."""
+    bars = judge(summary)
+    if not any(b.rule in RULES for b in bars):
+        return []
+    missed = sum(b.met is False for b in bars)
+    return [
+        "",
+        "## The bars",
+        "",
+        f"What issue 11 asks of APO-MORL, judged from the tables below: {missed} of {len(bars)} missed.",
+        "",
+        *markdown(bars),
+    ]

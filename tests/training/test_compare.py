@@ -48,6 +48,10 @@ def test_compare_local_pool(tmp_path: Path) -> None:
     m = re.search(r"\| apo-morl \| 2 \| (\d+) / (\d+) / (\d+) \|", md)
     assert m is not None and sum(int(x) for x in m.groups()) == 3, md
     assert "| scripted | 2 | (baseline) |" in md
+    # The bars: nsga2 is judged, spea2 (not in this comparison) is not, 2 seeds miss the 10 asked for.
+    assert "## The bars" in md and "| apo-morl | mean hypervolume >= nsga2's |" in md
+    assert "| apo-morl | mean utility >= spea2's | spea2 not compared | not judged |" in md
+    assert "| apo-morl | 10 training seeds | 2 | **missed** |" in md
     rows = list(csv.DictReader((tmp_path / "results.csv").open()))
     assert {r["algorithm"] for r in rows} == {"apo-morl", "scripted", "nsga2"}
     for png in ("hv_boxplot.png", "convergence.png", "front_projections.png", "parallel_coordinates.png"):
