@@ -226,6 +226,12 @@ class ApoMorlTrainer:
 
     def load_checkpoint(self) -> None:
         payload = torch.load(self.checkpoint_path, weights_only=False)
+        saved_grid = payload["config"].get("grid", "full")
+        if saved_grid != self.cfg.grid:
+            raise ValueError(
+                f"{self.checkpoint_path} was trained on the {saved_grid!r} archive grid, this run asks for "
+                f"{self.cfg.grid!r}: resume with --apo-set grid={saved_grid}, or train into a new --out"
+            )
         self.agent.load_state_dict(payload["agent"])
         rp = self.agent.replay
         for k, v in payload["replay"].items():
@@ -245,7 +251,15 @@ class ApoMorlTrainer:
         self.rng.bit_generator.state = payload["rng"]
         # Checkpoints written before these two were kept: the final round and certification run again.
         self.state.final_round = getattr(self.state, "final_round", False)
-        self.certification = payload.get("certification")
+        cert: Certification | None = payload.get("certification")
+        # A certification made with other held-out seeds or estimate, or none asked for now, is not kept.
+        if cert is not None and (
+            not self.cfg.certify_episodes
+            or cert.report["seeds"] != list(self.certify_seeds)
+            or cert.report["estimate_episodes"] != self.cfg.certify_estimate
+        ):
+            cert = None
+        self.certification = cert
         log.info("resumed from episode %d (%d ticks, stage %d)", self.state.episode, self.state.ticks, self.state.stage)
 
     # --- the archive -------------------------------------------------------------
@@ -528,6 +542,9 @@ class ApoMorlTrainer:
         since_round = 0
         try:
             while self._budget_left():
+                # More training (a resumed run given a larger budget) makes the final round and the
+                # certification out of date: they run again at the end.
+                s.final_round, self.certification = False, None
                 if s.stage == 1 and self._stage1_left():
                     rows = self._stage1_generation()
                 else:

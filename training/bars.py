@@ -19,6 +19,8 @@ RIVALS = ("spea2", "nsga2")
 #: Training seeds the issue asks for, per algorithm.
 SEEDS_WANTED = {"apo-morl": 10, "spea2": 10, "nsga2": 10, "moead": 10}
 MIN_WINS = 8
+#: The evaluation protocol's preferences that MIN_WINS counts against.
+N_PREFERENCES = 15
 
 
 @dataclass(frozen=True)
@@ -44,12 +46,16 @@ def judge(summary: Mapping[str, Any]) -> list[Bar]:
         else:
             n = v["win"] + v["tie"] + v["loss"]
             worse = "no preference significantly worse than scripted"
-            better = f"significantly better than scripted at >= {MIN_WINS} of {n} preferences"
+            better = f"significantly better than scripted at >= {MIN_WINS} of {N_PREFERENCES} preferences"
             out.append(Bar(rule, worse, _count(v["loss"], "loss", "losses"), v["loss"] == 0))
-            out.append(Bar(rule, better, _count(v["win"], "win", "wins"), v["win"] >= MIN_WINS))
+            # The bar is 8 of the protocol's 15 preferences; another protocol is not judged by it.
+            wins = _count(v["win"], "win", "wins") + ("" if n == N_PREFERENCES else f" of {n} preferences")
+            out.append(Bar(rule, better, wins, v["win"] >= MIN_WINS if n == N_PREFERENCES else None))
         for rival in RIVALS:
-            if rival not in rows or "utility_mean" not in rows[rival] or "utility_mean" not in row:
+            if rival not in rows:
                 out.append(Bar(rule, f"mean utility >= {rival}'s", f"{rival} not compared", None))
+            elif "utility_mean" not in rows[rival] or "utility_mean" not in row:
+                out.append(Bar(rule, f"mean utility >= {rival}'s", "no per-episode scores", None))
             else:
                 a, b = row["utility_mean"], rows[rival]["utility_mean"]
                 out.append(Bar(rule, f"mean utility >= {rival}'s", f"{a:.4f} vs {b:.4f}", a >= b))
@@ -67,15 +73,12 @@ def judge(summary: Mapping[str, Any]) -> list[Bar]:
                 None if p is None else bool(p < ALPHA and row["hv_mean"] > rows["scripted"]["hv_mean"]),
             )
         )
+        collisions = "0 collisions over every evaluation episode"
         if "collisions" in row:
-            out.append(
-                Bar(
-                    rule,
-                    "0 collisions over every evaluation episode",
-                    f"{row['collisions']} in {row['evaluation_episodes']}",
-                    row["collisions"] == 0,
-                )
-            )
+            n_col = row["collisions"]
+            out.append(Bar(rule, collisions, f"{n_col} in {row['evaluation_episodes']}", n_col == 0))
+        else:
+            out.append(Bar(rule, collisions, "no per-episode record", None))
     for algo, want in SEEDS_WANTED.items():
         have = rows[algo]["runs"] if algo in rows else 0
         out.append(Bar(algo, f"{want} training seeds", f"{have}", have >= want if algo in rows else None))

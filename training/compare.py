@@ -557,12 +557,13 @@ def _bars_section(summary: dict[str, Any]) -> list[str]:
     bars = judge(summary)
     if not any(b.rule in RULES for b in bars):
         return []
-    missed = sum(b.met is False for b in bars)
+    missed, unjudged = sum(b.met is False for b in bars), sum(b.met is None for b in bars)
     return [
         "",
         "## The bars",
         "",
-        f"What issue 11 asks of APO-MORL, judged from the tables below: {missed} of {len(bars)} missed.",
+        f"What issue 11 asks of APO-MORL, judged from the tables below: of {len(bars)} bars, {missed} missed "
+        f"and {unjudged} not judged (a rival or a record missing).",
         "",
         *markdown(bars),
     ]

@@ -68,3 +68,12 @@ def test_a_missing_rival_is_not_judged_and_too_few_seeds_is_a_miss() -> None:
 def test_a_collision_is_a_miss() -> None:
     v = _verdicts(_summary(collisions=1))
     assert v[("apo-morl", "0 collisions over every evaluation episode")] is False
+
+
+def test_wins_out_of_another_number_of_preferences_are_not_judged() -> None:
+    bar = "significantly better than scripted at >= 8 of 15 preferences"
+    v = _verdicts(_summary(vs_scripted={"win": 9, "tie": 21, "loss": 0}))
+    assert v[("apo-morl", bar)] is None
+    assert next(b for b in judge(_summary(vs_scripted={"win": 3, "tie": 0, "loss": 0})) if b.bar == bar).measured == (
+        "3 wins of 3 preferences"
+    )

@@ -1,9 +1,14 @@
-"""A run resumed from its checkpoint: a finished one goes straight to its outputs, unchanged."""
+"""A run resumed from its checkpoint: a finished one goes straight to its outputs, unchanged; more
+budget trains on and races and certifies again; other certification settings or grid are not reused."""
 
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
+from typing import Any
+
+import pytest
 
 from sim_client.config import CellConfig
 from training.apo_morl import ApoMorlTrainer
@@ -13,16 +18,27 @@ from training.interface import TrainRequest
 CELL = CellConfig(time_cap=6.0)
 
 
-def _trainer(out: Path) -> ApoMorlTrainer:
-    cfg = config_for(TrainRequest("apo-morl", 5, 1_200, out, cell_config=CELL))
+def _trainer(out: Path, ticks: int = 1_200, **overrides: str) -> ApoMorlTrainer:
+    cfg = config_for(TrainRequest("apo-morl", 5, ticks, out, cell_config=CELL, overrides=dict(overrides)))
     return ApoMorlTrainer(cfg, out, CELL)
 
 
-def test_a_finished_run_resumes_without_racing_or_certifying_again(tmp_path: Path) -> None:
-    first = _trainer(tmp_path).run(progress=False)
-    assert first["certification"] is not None and first["selection_episodes"] > 0
+@pytest.fixture(scope="module")
+def finished(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, Any]]:
+    out = tmp_path_factory.mktemp("finished")
+    return out, _trainer(out).run(progress=False)
 
-    again = _trainer(tmp_path)
+
+def _copy(finished: tuple[Path, dict[str, Any]], tmp_path: Path) -> Path:
+    return Path(shutil.copytree(finished[0], tmp_path / "run"))
+
+
+def test_a_finished_run_resumes_without_racing_or_certifying_again(
+    finished: tuple[Path, dict[str, Any]], tmp_path: Path
+) -> None:
+    first = finished[1]
+    assert first["certification"] is not None and first["selection_episodes"] > 0
+    again = _trainer(_copy(finished, tmp_path))
     again.load_checkpoint()
     assert again.state.final_round and again.certification is not None
     second = again.run(progress=False)
@@ -30,3 +46,31 @@ def test_a_finished_run_resumes_without_racing_or_certifying_again(tmp_path: Pat
     for key in ("episodes", "ticks", "selection_ticks", "selection_episodes", "certification"):
         assert second[key] == first[key], key
     assert json.dumps(second["archive"]) == json.dumps(first["archive"])
+
+
+def test_a_larger_budget_trains_on_and_races_and_certifies_again(
+    finished: tuple[Path, dict[str, Any]], tmp_path: Path
+) -> None:
+    first = finished[1]
+    more = _trainer(_copy(finished, tmp_path), ticks=2_400)
+    more.load_checkpoint()
+    second = more.run(progress=False)
+    assert second["ticks"] > first["ticks"] and second["selection_episodes"] > first["selection_episodes"]
+    # A new final round and a new certification, of the archive the longer run ended with.
+    assert second["certification"]["wall_s"] != first["certification"]["wall_s"]
+    assert second["hv_curve"][-1]["ticks"] == second["ticks"]
+    assert [r["grid"] for r in second["archive"]] == list(range(len(second["grid"])))
+
+
+def test_other_certification_settings_or_grid_are_not_taken_from_the_checkpoint(
+    finished: tuple[Path, dict[str, Any]], tmp_path: Path
+) -> None:
+    out = _copy(finished, tmp_path)
+    fewer = _trainer(out, certify_episodes="3", certify_estimate="3")
+    fewer.load_checkpoint()
+    assert fewer.state.final_round and fewer.certification is None
+    off = _trainer(out, certify_episodes="0")
+    off.load_checkpoint()
+    assert off.certification is None
+    with pytest.raises(ValueError, match="'coarse' archive grid, this run asks for 'full'"):
+        _trainer(out, grid="full").load_checkpoint()
