@@ -52,18 +52,15 @@ def judge(summary: Mapping[str, Any]) -> list[Bar]:
             wins = _count(v["win"], "win", "wins") + ("" if n == N_PREFERENCES else f" of {n} preferences")
             out.append(Bar(rule, better, wins, v["win"] >= MIN_WINS if n == N_PREFERENCES else None))
         for rival in RIVALS:
-            if rival not in rows:
-                out.append(Bar(rule, f"mean utility >= {rival}'s", f"{rival} not compared", None))
-            elif "utility_mean" not in rows[rival] or "utility_mean" not in row:
-                out.append(Bar(rule, f"mean utility >= {rival}'s", "no per-episode scores", None))
-            else:
-                a, b = row["utility_mean"], rows[rival]["utility_mean"]
-                out.append(Bar(rule, f"mean utility >= {rival}'s", f"{a:.4f} vs {b:.4f}", a >= b))
-            if rival not in rows:
-                out.append(Bar(rule, f"mean hypervolume >= {rival}'s", f"{rival} not compared", None))
-            else:
-                a, b = row["hv_mean"], rows[rival]["hv_mean"]
-                out.append(Bar(rule, f"mean hypervolume >= {rival}'s", f"{a:.4f} vs {b:.4f}", a >= b))
+            for key, what in (("utility_mean", "mean utility"), ("hv_mean", "mean hypervolume")):
+                bar = f"{what} >= {rival}'s"
+                if rival not in rows:
+                    out.append(Bar(rule, bar, f"{rival} not compared", None))
+                elif key not in rows[rival] or key not in row:
+                    out.append(Bar(rule, bar, "no per-episode scores", None))
+                else:
+                    a, b = row[key], rows[rival][key]
+                    out.append(Bar(rule, bar, f"{a:.4f} vs {b:.4f}", a >= b))
         p = row.get("hv_vs_scripted_p")
         out.append(
             Bar(

@@ -67,7 +67,7 @@ def archive_grid(kind: ArchiveGrid = "full") -> NDArray[np.float64]:
     nearest-weights rule then serves to preferences near that edge. Not the
     evaluation's random draws: these fill the simplex between them.
 
-    "coarse" keeps the first seven (one objective first at 0.75, and equal weights): the
+    "coarse" keeps seven of them, each objective first at 0.75 and equal weights: the
     smoke budget's grid, which runs every code path of the race at a quarter of its cost.
     """
     if kind == "coarse":

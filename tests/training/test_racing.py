@@ -154,7 +154,7 @@ def test_cells_must_match_the_grid_one_to_one() -> None:
         RacingArchive(CORNER_AND_EQUAL, SEEDS, cells=[PREF7[None]])
 
 
-def test_the_coarse_grid_is_the_full_grids_first_seven_and_splits_the_simplex() -> None:
+def test_the_coarse_grid_is_the_full_grids_corners_and_centre_and_splits_the_simplex() -> None:
     from training.evaluate import archive_grid, validation_preferences
 
     full, coarse = archive_grid(), archive_grid("coarse")
