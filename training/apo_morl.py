@@ -46,6 +46,7 @@ from sim_client.scripted import scripted_action
 from training.agent import ApoMorlAgent
 from training.certify import Certification, certify_rows
 from training.config import ApoMorlConfig
+from training.episode_store import EpisodeStore
 from training.evaluate import archive_grid, hypervolume, validation_preferences
 from training.nets import Actor
 from training.preferences import AdaptivePreferences, project_to_simplex_with_floor, sample_episode_weights
@@ -162,7 +163,9 @@ class ApoMorlTrainer:
         self.rng = np.random.default_rng(cfg.seed)
         self.env = SortingCellEnv(self.cell_config)
         # Selection episodes (most of a run's ticks) run on `workers` processes.
-        self.selection = SelectionPool(self.cell_config, workers)
+        # and are kept on disk, so that a run stopped between checkpoints does not run them again.
+        self.episodes = EpisodeStore(self.run_dir / "selection_episodes.pkl")
+        self.selection = SelectionPool(self.cell_config, workers, self.episodes)
         self.grid = archive_grid(cfg.grid)
         cells = voronoi_cells(self.grid, validation_preferences(cfg.cell_check)) if cfg.cell_check else None
         self.archive = RacingArchive(self.grid, SELECTION_SEEDS, cfg.archive_episodes, cfg.archive_screen, cells=cells)
@@ -525,6 +528,8 @@ class ApoMorlTrainer:
     def run(self, progress: bool = True) -> dict[str, Any]:
         cfg, s = self.cfg, self.state
         log_path = self.run_dir / "train_log.csv"
+        if s.episode == 0:
+            self.episodes.clear()  # kept episodes belong to the checkpoint they were run after
         new_log = not log_path.exists() or s.episode == 0
         log_file = log_path.open("w" if new_log else "a", newline="")
         writer = csv.DictWriter(log_file, fieldnames=LOG_FIELDS, extrasaction="ignore")
@@ -593,6 +598,8 @@ class ApoMorlTrainer:
             bar.close()
             log_file.close()
             self.selection.close()
+            if self.episodes.hits:
+                log.info("%d selection episodes replayed from %s", self.episodes.hits, self.episodes.path)
         return self.write_outputs()
 
     def certify(self, progress: bool = True) -> Certification:

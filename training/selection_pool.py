@@ -25,6 +25,7 @@ from numpy.typing import NDArray
 from sim_client.cell import Cell
 from sim_client.config import CellConfig
 from sim_client.env import SortingCellEnv
+from training.episode_store import EpisodeStore, episode_key
 
 #: ("constant", action) or ("actor", hidden layer sizes, state dict as numpy arrays)
 PolicySpec = tuple[Any, ...]
@@ -114,11 +115,17 @@ def run_one(spec: PolicySpec, weights: NDArray[np.float64], seed: int, cell: Cel
 
 
 class SelectionPool:
-    """Runs the selection episodes of one candidate on `workers` processes (1: in this process)."""
+    """Runs the selection episodes of one candidate on `workers` processes (1: in this process).
 
-    def __init__(self, cell_config: CellConfig, workers: int = 1) -> None:
+    With a `store`, an episode already run (same policy, weights, seed and cell) is
+    taken from it instead of run again, and every new one is added to it.
+    """
+
+    def __init__(self, cell_config: CellConfig, workers: int = 1, store: EpisodeStore | None = None) -> None:
         self.workers = workers
         self._config = cell_config
+        self._store = store
+        self._salt = cell_config.config_hash()
         self._cell: Cell | None = None
         self._pool: ProcessPoolExecutor | None = None
         if workers > 1:
@@ -131,23 +138,40 @@ class SelectionPool:
 
     def run_iter(self, spec: PolicySpec, weights: NDArray[np.float64], seeds: Sequence[int]) -> Iterator[EpisodeResult]:
         """One episode per seed, yielded in seed order as each is done (for a progress bar)."""
-        if self._pool is None or len(seeds) <= 1:
-            # A single seed is not worth a round trip to a worker.
-            if self._cell is None:
-                self._cell = Cell(self._config)
-            for s in seeds:
-                yield run_one(spec, weights, s, self._cell)
-            return
-        futures = [self._pool.submit(run_one, spec, weights, s) for s in seeds]
-        for f in futures:
-            yield f.result()
+        yield from self._run_fresh([(spec, weights, s) for s in seeds], stream=True)
 
     def run_jobs(self, jobs: Sequence[Job]) -> list[EpisodeResult]:
         """Episodes of several (policy, weights, seed) at once, in job order: the workers stay busy."""
-        if self._pool is None:
-            return [r for spec, w, s in jobs for r in self.run_iter(spec, w, [s])]
+        return list(self._run_fresh(jobs, stream=False))
+
+    def _run_fresh(self, jobs: Sequence[Job], stream: bool) -> Iterator[EpisodeResult]:
+        """The jobs' results in order: from the store where it has them, else run (and stored)."""
+        if self._store is None:
+            yield from self._run(jobs, stream)
+            return
+        keys = [episode_key(spec, w, s, self._salt) for spec, w, s in jobs]
+        known = [self._store.get(k) for k in keys]
+        todo = [j for j, got in zip(jobs, known, strict=True) if got is None]
+        ran = self._run(todo, stream)
+        for key, got in zip(keys, known, strict=True):
+            if got is not None:
+                yield got
+                continue
+            result = next(ran)
+            self._store.put(key, result)
+            yield result
+
+    def _run(self, jobs: Sequence[Job], stream: bool) -> Iterator[EpisodeResult]:
+        # A single episode is not worth a round trip to a worker, unless others run beside it.
+        if self._pool is None or (stream and len(jobs) <= 1):
+            if self._cell is None:
+                self._cell = Cell(self._config)
+            for spec, w, s in jobs:
+                yield run_one(spec, w, s, self._cell)
+            return
         futures = [self._pool.submit(run_one, spec, w, s) for spec, w, s in jobs]
-        return [f.result() for f in futures]
+        for f in futures:
+            yield f.result()
 
     def rollouts(
         self, actions: Sequence[NDArray[np.float32]], weights: Sequence[NDArray[np.float64]], seed: int
@@ -160,6 +184,8 @@ class SelectionPool:
             yield f.result()
 
     def close(self) -> None:
+        if self._store is not None:
+            self._store.close()
         if self._pool is not None:
             self._pool.shutdown(cancel_futures=True)
             self._pool = None

@@ -13,7 +13,9 @@ import pytest
 from sim_client.config import CellConfig
 from training.apo_morl import ApoMorlTrainer
 from training.baselines.apo import config_for
+from training.episode_store import EpisodeStore
 from training.interface import TrainRequest
+from training.selection_pool import SelectionPool
 
 CELL = CellConfig(time_cap=6.0)
 
@@ -74,3 +76,55 @@ def test_other_certification_settings_or_grid_are_not_taken_from_the_checkpoint(
     assert off.certification is None
     with pytest.raises(ValueError, match="'coarse' archive grid, this run asks for 'full'"):
         _trainer(out, grid="full").load_checkpoint()
+
+
+def test_a_run_killed_in_mid_race_resumes_to_the_same_archive_without_running_the_race_again(
+    finished: tuple[Path, dict[str, Any]], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Killed inside the second stage (no checkpoint between the end of the first stage and the
+    end of the race), the resumed run replays the episodes it kept instead of running them."""
+    first = finished[1]
+    out = tmp_path / "killed"
+    real_run = SelectionPool._run
+    left = {"episodes": 4}  # the smoke run's race of constants runs 6 before its first checkpoint
+
+    def dying(self: SelectionPool, jobs: Any, stream: bool) -> Any:
+        for result in real_run(self, jobs, stream):
+            if left["episodes"] == 0:
+                raise KeyboardInterrupt  # as a kill would
+            left["episodes"] -= 1
+            yield result
+
+    monkeypatch.setattr(SelectionPool, "_run", dying)
+    with pytest.raises(KeyboardInterrupt):
+        _trainer(out).run(progress=False)
+    monkeypatch.setattr(SelectionPool, "_run", real_run)
+    assert len(EpisodeStore(out / "selection_episodes.pkl")) == 4
+    again = _trainer(out)
+    again.load_checkpoint()
+    assert again.state.stage == 1  # the last checkpoint is the first stage's
+    second = again.run(progress=False)
+    assert again.episodes.hits == 4
+    # The run ends where the uninterrupted one did, its tick accounting included.
+    for key in ("episodes", "ticks", "selection_ticks", "selection_episodes"):
+        assert second[key] == first[key], key
+    assert json.dumps(second["archive"]) == json.dumps(first["archive"])
+
+
+def test_a_fresh_run_forgets_the_episodes_kept_in_its_directory(
+    finished: tuple[Path, dict[str, Any]], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Kept episodes belong to the checkpoint: with it gone, the code that ran them may have changed."""
+    out = _copy(finished, tmp_path)
+    kept = out / "selection_episodes.pkl"
+    assert len(EpisodeStore(kept)) > 0
+    (out / "checkpoint.pt").unlink()
+
+    def stop(self: ApoMorlTrainer) -> None:
+        raise KeyboardInterrupt  # the first generation: enough to see what the start did
+
+    monkeypatch.setattr(ApoMorlTrainer, "_stage1_generation", stop)
+    fresh = _trainer(out)
+    with pytest.raises(KeyboardInterrupt):
+        fresh.run(progress=False)
+    assert len(fresh.episodes) == 0 and not kept.exists()
