@@ -25,8 +25,23 @@ from numpy.typing import NDArray
 
 log = logging.getLogger(__name__)
 
+#: The code that runs a selection episode: the cell and its controller, the episode loop, the policies.
+_EPISODE_CODE = ("sim_client", "training/evaluate.py", "training/agent.py", "training/nets.py", "training/apo_morl.py")
+
 #: (scores, KPI summary, ticks) of one episode, as training.selection_pool returns it
 EpisodeResult = tuple[NDArray[np.float64], dict[str, Any], int]
+
+
+def code_digest() -> str:
+    """A digest of the source that runs an episode: a resumed run whose code changed replays nothing."""
+    root = Path(__file__).resolve().parent.parent
+    h = hashlib.sha256()
+    for name in _EPISODE_CODE:
+        p = root / name
+        for f in sorted(p.rglob("*.py")) if p.is_dir() else [p]:
+            h.update(str(f.relative_to(root)).encode())
+            h.update(f.read_bytes())
+    return h.hexdigest()
 
 
 def episode_key(spec: tuple[Any, ...], weights: NDArray[np.float64], seed: int, salt: str = "") -> str:

@@ -25,7 +25,7 @@ from numpy.typing import NDArray
 from sim_client.cell import Cell
 from sim_client.config import CellConfig
 from sim_client.env import SortingCellEnv
-from training.episode_store import EpisodeStore, episode_key
+from training.episode_store import EpisodeStore, code_digest, episode_key
 
 #: ("constant", action) or ("actor", hidden layer sizes, state dict as numpy arrays)
 PolicySpec = tuple[Any, ...]
@@ -117,15 +117,16 @@ def run_one(spec: PolicySpec, weights: NDArray[np.float64], seed: int, cell: Cel
 class SelectionPool:
     """Runs the selection episodes of one candidate on `workers` processes (1: in this process).
 
-    With a `store`, an episode already run (same policy, weights, seed and cell) is
-    taken from it instead of run again, and every new one is added to it.
+    With a `store`, an episode already run (same policy, weights, seed, cell and episode
+    code) is taken from it instead of run again, and every new one is added to it.
     """
 
     def __init__(self, cell_config: CellConfig, workers: int = 1, store: EpisodeStore | None = None) -> None:
         self.workers = workers
         self._config = cell_config
         self._store = store
-        self._salt = cell_config.config_hash()
+        # The cell (its config and MJCF) and the code that runs an episode, as the store's salt.
+        self._salt = cell_config.config_hash() + code_digest() if store is not None else ""
         self._cell: Cell | None = None
         self._pool: ProcessPoolExecutor | None = None
         if workers > 1:

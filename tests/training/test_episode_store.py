@@ -6,10 +6,12 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pytest
 import torch
 
 from sim_client.config import CellConfig
 from sim_client.scripted import scripted_action
+from training import selection_pool
 from training.episode_store import EpisodeStore, episode_key
 from training.nets import Actor
 from training.selection_pool import SelectionPool
@@ -89,3 +91,22 @@ def test_a_torn_last_record_is_dropped_and_appending_goes_on(tmp_path: Path) -> 
     assert got is not None and got[2] == 101 and back.hits == 1
     back.clear()
     assert not path.exists() and len(back) == 0 and EpisodeStore(path).get("k1") is None
+
+
+def test_episodes_kept_under_other_code_are_not_replayed(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    path = tmp_path / "episodes.pkl"
+    spec = ("constant", scripted_action())
+    first = SelectionPool(CELL, store=EpisodeStore(path))
+    try:
+        first.run(spec, W, [20000])
+    finally:
+        first.close()
+    # The cell's controller edited between the kill and the resume.
+    monkeypatch.setattr(selection_pool, "code_digest", lambda: "edited")
+    store = EpisodeStore(path)
+    edited = SelectionPool(CELL, store=store)
+    try:
+        edited.run(spec, W, [20000])
+    finally:
+        edited.close()
+    assert store.hits == 0 and len(store) == 2
