@@ -166,6 +166,7 @@ class ApoMorlTrainer:
         # and are kept on disk, so that a run stopped between checkpoints does not run them again.
         self.episodes = EpisodeStore(self.run_dir / "selection_episodes.pkl")
         self.selection = SelectionPool(self.cell_config, workers, self.episodes)
+        self._resumed = False
         self.grid = archive_grid(cfg.grid)
         cells = voronoi_cells(self.grid, validation_preferences(cfg.cell_check)) if cfg.cell_check else None
         self.archive = RacingArchive(self.grid, SELECTION_SEEDS, cfg.archive_episodes, cfg.archive_screen, cells=cells)
@@ -263,6 +264,7 @@ class ApoMorlTrainer:
         ):
             cert = None
         self.certification = cert
+        self._resumed = True  # the kept selection episodes go with this checkpoint
         log.info("resumed from episode %d (%d ticks, stage %d)", self.state.episode, self.state.ticks, self.state.stage)
 
     # --- the archive -------------------------------------------------------------
@@ -528,7 +530,7 @@ class ApoMorlTrainer:
     def run(self, progress: bool = True) -> dict[str, Any]:
         cfg, s = self.cfg, self.state
         log_path = self.run_dir / "train_log.csv"
-        if s.episode == 0:
+        if not self._resumed:
             self.episodes.clear()  # kept episodes belong to the checkpoint they were run after
         new_log = not log_path.exists() or s.episode == 0
         log_file = log_path.open("w" if new_log else "a", newline="")

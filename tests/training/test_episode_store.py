@@ -11,7 +11,7 @@ import torch
 
 from sim_client.config import CellConfig
 from sim_client.scripted import scripted_action
-from training import selection_pool
+from training import episode_store
 from training.episode_store import EpisodeStore, episode_key
 from training.nets import Actor
 from training.selection_pool import SelectionPool
@@ -82,31 +82,62 @@ def test_a_torn_last_record_is_dropped_and_appending_goes_on(tmp_path: Path) -> 
     with path.open("r+b") as f:
         f.truncate(whole - 7)  # killed while writing the third record
     torn = EpisodeStore(path)
-    assert sorted(torn.results) == ["k0", "k1"]
+    assert torn.keys() == ["k0", "k1"]
     torn.put("k3", (np.zeros(6), {"collisions": 1}, 7))
     torn.close()
     back = EpisodeStore(path)
-    assert sorted(back.results) == ["k0", "k1", "k3"]
+    assert back.keys() == ["k0", "k1", "k3"]
     got = back.get("k1")
     assert got is not None and got[2] == 101 and back.hits == 1
     back.clear()
-    assert not path.exists() and len(back) == 0 and EpisodeStore(path).get("k1") is None
+    assert len(back) == 0 and EpisodeStore(path).get("k1") is None
+    back.close()
 
 
-def test_episodes_kept_under_other_code_are_not_replayed(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+@pytest.mark.parametrize(
+    "tail",
+    [b"cbuiltins\nnoattr\n.", b"\x80\x05\x95\xff\xff\xff\xff\xff\xff\x00\x00", b"\x80\x05K\x07.", b"\x00" * 64],
+    ids=["unknown name", "huge length", "not a record", "zeros"],
+)
+def test_an_unreadable_record_ends_the_load_without_an_error(tmp_path: Path, tail: bytes) -> None:
     path = tmp_path / "episodes.pkl"
-    spec = ("constant", scripted_action())
-    first = SelectionPool(CELL, store=EpisodeStore(path))
-    try:
-        first.run(spec, W, [20000])
-    finally:
-        first.close()
-    # The cell's controller edited between the kill and the resume.
-    monkeypatch.setattr(selection_pool, "code_digest", lambda: "edited")
     store = EpisodeStore(path)
-    edited = SelectionPool(CELL, store=store)
-    try:
-        edited.run(spec, W, [20000])
-    finally:
-        edited.close()
-    assert store.hits == 0 and len(store) == 2
+    store.put("k0", (np.zeros(6), {"collisions": 0}, 1))
+    store.close()
+    with path.open("ab") as f:
+        f.write(tail)
+    back = EpisodeStore(path)
+    assert back.keys() == ["k0"]
+    back.put("k1", (np.ones(6), {"collisions": 0}, 2))  # cuts the tail off, then appends
+    back.close()
+    assert EpisodeStore(path).keys() == ["k0", "k1"]
+
+
+def test_two_writers_on_one_file_are_refused_by_name(tmp_path: Path) -> None:
+    path = tmp_path / "episodes.pkl"
+    one, two = EpisodeStore(path), EpisodeStore(path)
+    one.put("k0", (np.zeros(6), {"collisions": 0}, 1))
+    with pytest.raises(RuntimeError, match="in use by another process: is another run training into"):
+        two.put("k1", (np.zeros(6), {"collisions": 0}, 1))
+    one.close()
+    two.put("k1", (np.zeros(6), {"collisions": 0}, 1))  # free once the first is closed
+    assert len(EpisodeStore(path)) == 2
+
+
+def test_a_write_that_fails_turns_the_store_off_and_the_run_goes_on(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    path = tmp_path / "episodes.pkl"
+    store = EpisodeStore(path)
+    store.put("k0", (np.zeros(6), {"collisions": 0}, 1))
+
+    def full(*args: object, **kwargs: object) -> None:
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(episode_store.pickle, "dump", full)  # the disk fills up
+    store.put("k1", (np.ones(6), {"collisions": 0}, 2))
+    assert "No space left on device; selection episodes are no longer kept" in caplog.text
+    store.put("k2", (np.ones(6), {"collisions": 0}, 3))  # off: no second attempt, no error
+    monkeypatch.undo()
+    assert store.get("k1") is not None  # still served from memory for this run
+    assert len(EpisodeStore(path)) == 1

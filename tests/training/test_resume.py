@@ -11,6 +11,7 @@ from typing import Any
 import pytest
 
 from sim_client.config import CellConfig
+from training import selection_pool
 from training.apo_morl import ApoMorlTrainer
 from training.baselines.apo import config_for
 from training.episode_store import EpisodeStore
@@ -98,13 +99,24 @@ def test_a_run_killed_in_mid_race_resumes_to_the_same_archive_without_running_th
     monkeypatch.setattr(SelectionPool, "_run", dying)
     with pytest.raises(KeyboardInterrupt):
         _trainer(out).run(progress=False)
+    kept = out / "selection_episodes.pkl"
+    assert len(EpisodeStore(kept)) == 4
+    ran: list[int] = []
+
+    def counted(spec: Any, weights: Any, seed: int, cell: Any = None) -> Any:
+        ran.append(seed)
+        return real_run_one(spec, weights, seed, cell)
+
+    real_run_one = selection_pool.run_one
     monkeypatch.setattr(SelectionPool, "_run", real_run)
-    assert len(EpisodeStore(out / "selection_episodes.pkl")) == 4
+    monkeypatch.setattr(selection_pool, "run_one", counted)
     again = _trainer(out)
     again.load_checkpoint()
     assert again.state.stage == 1  # the last checkpoint is the first stage's
     second = again.run(progress=False)
+    # The 4 kept episodes were replayed, and only the rest ran: each new record is one episode run.
     assert again.episodes.hits == 4
+    assert len(ran) == len(EpisodeStore(kept)) - 4 > 0
     # The run ends where the uninterrupted one did, its tick accounting included.
     for key in ("episodes", "ticks", "selection_ticks", "selection_episodes"):
         assert second[key] == first[key], key
@@ -127,4 +139,4 @@ def test_a_fresh_run_forgets_the_episodes_kept_in_its_directory(
     fresh = _trainer(out)
     with pytest.raises(KeyboardInterrupt):
         fresh.run(progress=False)
-    assert len(fresh.episodes) == 0 and not kept.exists()
+    assert len(fresh.episodes) == 0 and kept.stat().st_size == 0
