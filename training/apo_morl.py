@@ -162,8 +162,8 @@ class ApoMorlTrainer:
         self.state = TrainState()
         self.rng = np.random.default_rng(cfg.seed)
         self.env = SortingCellEnv(self.cell_config)
-        # Selection episodes (most of a run's ticks) run on `workers` processes.
-        # and are kept on disk, so that a run stopped between checkpoints does not run them again.
+        # Selection episodes (most of a run's ticks) run on `workers` processes and are kept on
+        # disk, so that a run stopped between checkpoints does not run them again.
         self.episodes = EpisodeStore(self.run_dir / "selection_episodes.pkl")
         self.selection = SelectionPool(self.cell_config, workers, self.episodes)
         self._resumed = False

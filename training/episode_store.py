@@ -62,9 +62,9 @@ def code_digest() -> str:
     return h.hexdigest()
 
 
-def episode_key(spec: tuple[Any, ...], weights: NDArray[np.float64], seed: int, salt: str = "") -> str:
-    """A digest of everything that fixes a selection episode: the policy (a constant action, or an
-    actor's layer sizes and weights), the preference weights, the seed, and `salt` (the cell and code)."""
+def policy_digest(spec: tuple[Any, ...], salt: str = "") -> Any:
+    """The part of an episode's key that the policy fixes: `salt` (the cell and code), then the
+    policy (a constant action, or an actor's layer sizes and weights). A hashlib object to copy."""
     h = hashlib.sha256(salt.encode())
     h.update(str(spec[0]).encode())
     if spec[0] == "constant":
@@ -76,9 +76,21 @@ def episode_key(spec: tuple[Any, ...], weights: NDArray[np.float64], seed: int, 
             h.update(name.encode())
             h.update(str(arr.dtype).encode() + repr(arr.shape).encode())
             h.update(arr.tobytes())
+    return h
+
+
+def key_from(policy: Any, weights: NDArray[np.float64], seed: int) -> str:
+    """An episode's key from its policy's digest (policy_digest), preference weights and seed."""
+    h = policy.copy()
     h.update(np.ascontiguousarray(weights, dtype=np.float64).tobytes())
     h.update(int(seed).to_bytes(8, "little", signed=True))
-    return h.hexdigest()
+    return str(h.hexdigest())
+
+
+def episode_key(spec: tuple[Any, ...], weights: NDArray[np.float64], seed: int, salt: str = "") -> str:
+    """A digest of everything that fixes a selection episode: the policy (a constant action, or an
+    actor's layer sizes and weights), the preference weights, the seed, and `salt` (the cell and code)."""
+    return key_from(policy_digest(spec, salt), weights, seed)
 
 
 def _is_record(obj: object) -> bool:

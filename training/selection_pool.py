@@ -25,7 +25,7 @@ from numpy.typing import NDArray
 from sim_client.cell import Cell
 from sim_client.config import CellConfig
 from sim_client.env import SortingCellEnv
-from training.episode_store import EpisodeStore, code_digest, episode_key
+from training.episode_store import EpisodeStore, code_digest, key_from, policy_digest
 
 #: ("constant", action) or ("actor", hidden layer sizes, state dict as numpy arrays)
 PolicySpec = tuple[Any, ...]
@@ -150,7 +150,12 @@ class SelectionPool:
         if self._store is None:
             yield from self._run(jobs, stream)
             return
-        keys = [episode_key(spec, w, s, self._salt) for spec, w, s in jobs]
+        # An actor's weights are hashed once per call, not once per seed of the same spec.
+        digests: dict[int, Any] = {}
+        for spec, _, _ in jobs:
+            if id(spec) not in digests:
+                digests[id(spec)] = policy_digest(spec, self._salt)
+        keys = [key_from(digests[id(spec)], w, s) for spec, w, s in jobs]
         known = [self._store.get(k) for k in keys]
         todo = [j for j, got in zip(jobs, known, strict=True) if got is None]
         ran = self._run(todo, stream)
