@@ -63,14 +63,29 @@ def source_commit() -> str:
         return "unknown"
 
 
-def export_actor(actor: Actor, path: Path) -> None:
+#: How far a constant actor's tanh(prior) may sit from its exact set point: the prior holds
+#: arctanh of the action clipped to +-0.999 (Actor.make_constant), so a bound is 0.001 off.
+SETPOINT_TOLERANCE = 2e-3
+
+
+def export_actor(actor: Actor, path: Path, setpoint: NDArray[np.floating] | None = None) -> None:
     """Write one actor as an ONNX graph with a dynamic batch dimension.
 
-    A constant actor (a set point) is written as the constant it computes; `parity`
-    still compares the file with the whole actor.
+    A constant actor (a set point) is written as the constant it computes, or as
+    `setpoint`, the exact action the race and the certification ran (run.json's
+    `constants`): the actor's prior stops 0.001 short of a bound, and that difference
+    is enough to change an episode.
     """
     actor = actor.eval()
     module: torch.nn.Module = ConstantActor(actor).eval() if actor.is_constant() else actor
+    if setpoint is not None:
+        if not isinstance(module, ConstantActor):
+            raise ValueError(f"{path.name}: a set point was given for an actor that depends on its observation")
+        exact = torch.as_tensor(np.clip(np.asarray(setpoint, dtype=np.float32), -1.0, 1.0))
+        off = float(torch.max(torch.abs(exact - module.constant))) if exact.shape == module.constant.shape else np.inf
+        if off > SETPOINT_TOLERANCE:
+            raise ValueError(f"{path.name}: run.json's set point is {off:.3g} from the snapshot's constant")
+        module.constant.copy_(exact)
     example = torch.zeros(1, layout.OBSERVATION.size)
     batch = torch.export.Dim("batch", min=1, max=4096)
     torch.onnx.export(
@@ -93,11 +108,13 @@ def random_observations(n: int, seed: int = 0) -> NDArray[np.float32]:
     return rng.uniform(low, high, size=(n, len(low))).astype(np.float32)
 
 
-def parity(actor: Actor, path: Path, n: int = PARITY_SAMPLES) -> float:
-    """Largest |torch - ONNX Runtime| over n random observations."""
+def parity(actor: Actor, path: Path, n: int = PARITY_SAMPLES, setpoint: NDArray[np.floating] | None = None) -> float:
+    """Largest |torch - ONNX Runtime| over n random observations (against `setpoint` if given)."""
     obs = random_observations(n)
     with torch.no_grad():
         ref = actor.eval()(torch.as_tensor(obs)).numpy()
+    if setpoint is not None:
+        ref = np.broadcast_to(np.clip(np.asarray(setpoint, dtype=np.float32), -1.0, 1.0), ref.shape)
     sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     out = np.asarray(sess.run(["action"], {"obs": obs})[0])
     return float(np.max(np.abs(out - ref)))
@@ -115,13 +132,16 @@ def export_run(run_dir: Path, out_dir: Path, hidden: tuple[int, ...] | None = No
     out_dir.mkdir(parents=True, exist_ok=True)
     for stale in out_dir.glob("policy_*.onnx"):
         stale.unlink()
+    # The exact set points the race and the certification ran; older runs lack them.
+    setpoints = {int(k): np.asarray(v, dtype=np.float32) for k, v in summary.get("constants", {}).items()}
     files: dict[int, tuple[str, str, float]] = {}
     for sid in sorted({int(r["snapshot"]) for r in rows}):
         actor = Actor(hidden)
         actor.load_state_dict(snapshots[sid])
         name = f"policy_{sid:05d}.onnx"
-        export_actor(actor, out_dir / name)
-        err = parity(actor, out_dir / name)
+        setpoint = setpoints.get(sid) if actor.is_constant() else None
+        export_actor(actor, out_dir / name, setpoint)
+        err = parity(actor, out_dir / name, setpoint=setpoint)
         if err > PARITY_TOLERANCE:
             raise RuntimeError(f"torch/ONNX parity {err:.2e} exceeds {PARITY_TOLERANCE:.0e} for {name}")
         files[sid] = (name, sha256_file(out_dir / name), err)

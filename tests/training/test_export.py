@@ -123,3 +123,66 @@ def test_export_refuses_an_empty_archive(tmp_path: Path) -> None:
     torch.save({}, run / "snapshots.pt")
     with pytest.raises(ValueError, match="empty Pareto archive"):
         export_run(run, tmp_path / "out")
+
+
+#: A set point with a component at its bound, as the race often finds (5 of the default
+#: archive's 8 distinct set points of 2026-12-24 sit at -1 in one component).
+AT_BOUND = np.array([0.37358540296554565, -0.7492097, -0.39502242, -1.0, -0.7872884], dtype=np.float32)
+
+
+def test_a_set_point_at_a_bound_is_exported_exactly(tmp_path: Path) -> None:
+    import onnxruntime as ort
+
+    actor = Actor().make_constant(AT_BOUND.astype(np.float64))
+    path = tmp_path / "c.onnx"
+    export_actor(actor, path)  # from the actor alone: its prior stops short of the bound
+    short = ort.InferenceSession(str(path)).run(["action"], {"obs": random_observations(1)})[0][0]
+    assert short[3] == pytest.approx(-0.999, abs=1e-6)
+    export_actor(actor, path, AT_BOUND)
+    exact = ort.InferenceSession(str(path)).run(["action"], {"obs": random_observations(3)})[0]
+    np.testing.assert_array_equal(exact, np.tile(AT_BOUND, (3, 1)))
+    assert parity(actor, path, n=100, setpoint=AT_BOUND) == 0.0
+
+
+def test_a_set_point_that_is_not_the_snapshot_is_refused(tmp_path: Path) -> None:
+    actor = Actor().make_constant(AT_BOUND.astype(np.float64))
+    with pytest.raises(ValueError, match=r"set point is 0\.1 from the snapshot's constant"):
+        export_actor(actor, tmp_path / "c.onnx", AT_BOUND + np.float32(0.1) * (np.arange(5) == 0))
+    with pytest.raises(ValueError, match="depends on its observation"):
+        export_actor(Actor(), tmp_path / "a.onnx", AT_BOUND)
+
+
+def test_export_run_deploys_the_set_point_the_race_ran(tmp_path: Path) -> None:
+    """The entry the service loads scores, seed for seed, what the trainer's race and certification
+    scored for that set point (training.selection_pool.run_one on ("constant", action))."""
+    from policy_store.store import PolicyStore
+    from sim_client.cell import Cell
+    from sim_client.config import CellConfig
+    from training.evaluate import run_episodes
+    from training.selection_pool import run_one
+
+    run, arch = tmp_path / "run", tmp_path / "archive"
+    run.mkdir()
+    w = np.full(6, 1 / 6)
+    torch.save({7: Actor().make_constant(AT_BOUND.astype(np.float64)).state_dict()}, run / "snapshots.pt")
+    row = {"snapshot": 7, "weights": w.tolist(), "mean": [0.5] * 6, "ci95": [0.01] * 6, "kpis": {}, "episodes": 30}
+    summary = {
+        "algorithm": "apo-morl",
+        "config": {"actor_hidden": [256, 256, 256]},
+        "episodes": 1,
+        "ticks": 1,
+        "wall_s": 1.0,
+        "archive": [row],
+        "constants": {"7": AT_BOUND.tolist()},
+        "cell_config_hash": CellConfig().config_hash(),
+    }
+    (run / "run.json").write_text(json.dumps(summary))
+    export_run(run, arch)
+    store = PolicyStore(manifest_layouts(), expected_config_hash=CellConfig().config_hash())
+    entry = store.load(arch).entries[0]
+    np.testing.assert_array_equal(entry.act_raw(random_observations(1)[0]), AT_BOUND)
+    seed = 20_010
+    raced = run_one(("constant", AT_BOUND), w, seed, Cell(CellConfig()))
+    ((deployed, kpis),) = run_episodes(entry, entry.weights, [seed], Cell(CellConfig()))
+    np.testing.assert_array_equal(deployed, raced[0])
+    assert kpis["collisions"] == raced[1]["collisions"]

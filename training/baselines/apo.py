@@ -12,7 +12,7 @@ import torch
 from numpy.typing import NDArray
 
 from training.agent import TorchPolicy
-from training.apo_morl import ApoMorlTrainer, ticks_per_episode
+from training.apo_morl import ApoMorlTrainer, ConstantPolicy, ticks_per_episode
 from training.config import ApoMorlConfig
 from training.evaluate import Deployment
 from training.interface import Trained, TrainRequest
@@ -59,7 +59,7 @@ def train(req: TrainRequest) -> Trained:
         trainer.load_checkpoint()
     summary = trainer.run(progress=req.progress)
     entries = summary["archive"]
-    deploy = make_deploy(entries, trainer.state.snapshots, cfg.actor_hidden, "nearest")
+    deploy = make_deploy(entries, trainer.state.snapshots, cfg.actor_hidden, "nearest", summary.get("constants"))
     return Trained(
         deploy,
         summary["ticks"],
@@ -106,16 +106,23 @@ def make_deploy(
     snapshots: dict[int, dict[str, torch.Tensor]],
     hidden: tuple[int, ...],
     rule: str,
+    constants: dict[str, list[float]] | None = None,
 ) -> Callable[[NDArray[np.float64]], Deployment]:
     """The policy store's two selection rules over an archive.
 
     nearest: the entry whose conditioning weights are nearest to w (the article's rule);
     utility: the entry with the highest measured w . objectives (on the selection seeds).
+    `constants` (run.json's, snapshot -> action) deploys a set point as the exact action the
+    race and the certification ran, as the export writes it.
     """
     weights = np.array([e["weights"] for e in entries])
     means = np.array([e["mean"] for e in entries])
-    policies: dict[int, TorchPolicy] = {}
+    exact = {int(k): np.asarray(v, dtype=np.float32) for k, v in (constants or {}).items()}
+    policies: dict[int, TorchPolicy | ConstantPolicy] = {}
     for sid, sd in snapshots.items():
+        if int(sid) in exact:
+            policies[int(sid)] = ConstantPolicy(exact[int(sid)])
+            continue
         actor = Actor(tuple(hidden))
         actor.load_state_dict({k: torch.as_tensor(v) for k, v in sd.items()})
         policies[int(sid)] = TorchPolicy(actor)
@@ -143,7 +150,9 @@ def reuse_with_utility(req: TrainRequest) -> Trained:
         )
     run = json.loads((run_dir / "run.json").read_text())
     snapshots = torch.load(run_dir / "snapshots.pt", weights_only=True)
-    deploy = make_deploy(run["archive"], snapshots, tuple(run["config"]["actor_hidden"]), "utility")
+    deploy = make_deploy(
+        run["archive"], snapshots, tuple(run["config"]["actor_hidden"]), "utility", run.get("constants")
+    )
     return Trained(
         deploy,
         int(run["ticks"]),
