@@ -13,8 +13,8 @@ also judges it:
 - test (the comparison and the calibration check): 60 000 and up, never used
   for anything else. The range 10 000 - 19 999 held the test seeds of the
   first comparison, and 70 000 - 70 099, 71 000 - 71 099 and 72 000 - 72 099 the
-  calibration checks whose collisions were then traced; all four are retired rather
-  than reused.
+  calibration checks whose collisions were then traced, and 73 000 - 73 099 the one
+  whose calibration misses were; all five are retired rather than reused.
 """
 
 from __future__ import annotations
@@ -35,10 +35,11 @@ CERTIFICATION_ESTIMATE: Final = 30
 TEST_SEEDS: Final = tuple(range(60_000, 60_100))
 #: The default archive's calibration check: fresh seeds beyond the test range. The blocks
 #: 70 000 - 70 099 (the assessments of 2026-12-19 and 12-20), 71 000 - 71 099 and
-#: 72 000 - 72 099 (both 2026-12-23) had their collisions traced and fixed in the controller:
-#: a clean run on them would no longer be fresh, so they are retired, like the first
-#: comparison's test seeds.
-CALIBRATION_SEEDS: Final = tuple(range(73_000, 73_100))
+#: 72 000 - 72 099 (both 2026-12-23) had their collisions traced and fixed in the controller,
+#: and 73 000 - 73 099 (2026-12-24) its calibration misses traced to the export (set points
+#: deployed 0.001 inside a bound): a clean run on them would no longer be fresh, so they are
+#: retired, like the first comparison's test seeds.
+CALIBRATION_SEEDS: Final = tuple(range(74_000, 74_100))
 
 
 def train_seed(run_seed: int, index: int) -> int:

@@ -79,7 +79,7 @@ def test_the_seeds_are_disjoint_from_training_racing_test_and_assess() -> None:
     assert not cert & set(RACING_SEEDS)
     assert SELECTION_SEEDS[:10] == RACING_SEEDS  # the racing's default 10 (archive_episodes)
     assert min(cert) >= TRAIN_LIMIT  # training seeds are below it
-    assert not cert & set(TEST_SEEDS) and not cert & set(CALIBRATION_SEEDS)  # assess: 73 000 ..
+    assert not cert & set(TEST_SEEDS) and not cert & set(CALIBRATION_SEEDS)  # assess: 74 000 ..
     assert tuple(range(20_010, 20_040)) == CERTIFICATION_SEEDS
     # What the racing and the pymoo baselines' re-evaluation take from the band by default.
     from training.baselines.evolutionary import SELECTION_EPISODES
