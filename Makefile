@@ -48,7 +48,7 @@ pytest: $(VENV)/.full
 # then judge the archive on fresh seeds as deployed (calibration, variance split,
 # collisions); assess exits non-zero if any entry collides.
 default-archive: $(VENV)/.full
-	$(BIN)/apo-morl train --algo apo-morl --seed 0 --out runs/default --no-evaluate
+	$(BIN)/apo-morl train --algo apo-morl --seed 0 --budget small --out runs/default --no-evaluate
 	$(BIN)/apo-morl export runs/default --out policy_store/default_archive
 	$(BIN)/apo-morl assess policy_store/default_archive --seeds 100 --out docs/results/default_archive_assess.json
 
