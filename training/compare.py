@@ -2,7 +2,9 @@
 
 Runs are independent; they go to a local process pool, or to Ray tasks when a
 Ray address is given. Finished runs (raw JSON present) are not redone, so an
-interrupted comparison resumes where it stopped.
+interrupted comparison resumes where it stopped, on another machine too when the raw
+JSON is copied there: a run that reuses another's starts as soon as that one finishes,
+so no finished run needs its directory kept (`next_task`).
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ import os
 import platform
 import time
 from collections.abc import Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from pathlib import Path
 from typing import Any
 
@@ -45,6 +47,23 @@ def raw_path(out_dir: Path, algorithm: str, seed: int) -> Path:
     return out_dir / "raw" / f"{algorithm}_seed{seed}.json"
 
 
+Task = tuple[str, int]
+
+
+def next_task(queue: Sequence[Task], unfinished: set[Task]) -> Task | None:
+    """The queued run to start next, or None while every queued run waits on an unfinished one.
+
+    A run that reuses another's (DEPENDS) starts as soon as that one has finished, ahead of
+    the rest of the queue: the finished run's directory is then needed for minutes, not
+    until the whole comparison ends, so an interrupted comparison loses no work that only
+    a kept run directory could resume.
+    """
+    ready = [t for t in queue if (DEPENDS.get(t[0]), t[1]) not in unfinished]
+    dependents = [t for t in ready if t[0] in DEPENDS]
+    pick = dependents or ready
+    return pick[0] if pick else None
+
+
 def run_all(
     algorithms: Sequence[str],
     seeds: Sequence[int],
@@ -56,35 +75,40 @@ def run_all(
     progress: bool = True,
     overrides: dict[str, Any] | None = None,
 ) -> None:
-    """Run every missing (algorithm, seed) pair; `overrides` set APO-MORL config fields."""
-    todo = [(a, s) for s in seeds for a in algorithms if not raw_path(out_dir, a, s).exists()]
-    if not todo:
+    """Run every missing (algorithm, seed) pair, `workers` at a time; `overrides` set APO-MORL config fields."""
+    queue: list[Task] = [(a, s) for s in seeds for a in algorithms if not raw_path(out_dir, a, s).exists()]
+    if not queue:
         return
-    # Algorithms that reuse another's run go last, once what they reuse has finished.
-    todo.sort(key=lambda t: t[0] in DEPENDS)
     from tqdm import tqdm
 
-    bar = tqdm(total=len(todo), desc=f"compare ({budget})", unit="run", disable=not progress)
+    bar = tqdm(total=len(queue), desc=f"compare ({budget})", unit="run", disable=not progress)
     if ray_address is not None or use_ray:
         import ray
 
         ray.init(address=ray_address, ignore_reinit_error=True, include_dashboard=False, log_to_driver=False)
         remote = ray.remote(num_cpus=1)(_task)
-        for phase in (False, True):
-            pending = [remote.remote(a, s, budget, str(out_dir), overrides) for a, s in todo if (a in DEPENDS) == phase]
-            while pending:
-                done, pending = ray.wait(pending, num_returns=1)
-                for ref in done:
-                    bar.set_postfix_str(ray.get(ref))
-                    bar.update(1)
+        in_flight: dict[Any, Task] = {}
+        while queue or in_flight:
+            while len(in_flight) < workers and (t := next_task(queue, {*queue, *in_flight.values()})):
+                queue.remove(t)
+                in_flight[remote.remote(t[0], t[1], budget, str(out_dir), overrides)] = t
+            done, _ = ray.wait(list(in_flight), num_returns=1)
+            for ref in done:
+                in_flight.pop(ref)
+                bar.set_postfix_str(ray.get(ref))
+                bar.update(1)
         ray.shutdown()
     else:
         ctx = mp.get_context("spawn")
         with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
-            for phase in (False, True):
-                batch = [(a, s) for a, s in todo if (a in DEPENDS) == phase]
-                futures = [pool.submit(_task, a, s, budget, str(out_dir), overrides) for a, s in batch]
-                for fut in as_completed(futures):
+            running: dict[Future[str], Task] = {}
+            while queue or running:
+                while len(running) < workers and (t := next_task(queue, {*queue, *running.values()})):
+                    queue.remove(t)
+                    running[pool.submit(_task, t[0], t[1], budget, str(out_dir), overrides)] = t
+                finished, _ = wait(running, return_when=FIRST_COMPLETED)
+                for fut in finished:
+                    running.pop(fut)
                     bar.set_postfix_str(fut.result())
                     bar.update(1)
     bar.close()
