@@ -39,6 +39,7 @@ from numpy.typing import NDArray
 
 from sim_client.layout import N_OBJECTIVES
 from training.evaluate import hypervolume
+from training.interface import run_constants
 from training.racing import mean_ci, mean_kpis
 from training.seeds import CERTIFICATION_ESTIMATE, CERTIFICATION_SEEDS
 from training.selection_pool import EpisodeResult, PolicySpec
@@ -261,7 +262,7 @@ def certify_run(
         raise ValueError(f"{run_dir} has an empty archive: nothing to certify")
     hidden = tuple(summary["config"]["actor_hidden"])
     snapshots: dict[int, dict[str, torch.Tensor]] = torch.load(run_dir / "snapshots.pt", weights_only=True)
-    constants = {int(k): np.asarray(v, dtype=np.float32) for k, v in summary.get("constants", {}).items()}
+    constants = run_constants(summary)
 
     def spec(sid: int) -> PolicySpec:
         if sid in constants:

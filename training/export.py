@@ -35,6 +35,7 @@ from policy_store.manifest import (
     write_manifest,
 )
 from sim_client import layout
+from training.interface import run_constants
 from training.nets import Actor, ConstantActor
 
 PARITY_TOLERANCE = 1e-5
@@ -68,6 +69,11 @@ def source_commit() -> str:
 SETPOINT_TOLERANCE = 2e-3
 
 
+def _action(setpoint: NDArray[np.floating]) -> NDArray[np.float32]:
+    """A set point as the float32 action in [-1, 1] that the graph returns."""
+    return np.clip(np.asarray(setpoint, dtype=np.float32), -1.0, 1.0)
+
+
 def export_actor(actor: Actor, path: Path, setpoint: NDArray[np.floating] | None = None) -> None:
     """Write one actor as an ONNX graph with a dynamic batch dimension.
 
@@ -81,7 +87,7 @@ def export_actor(actor: Actor, path: Path, setpoint: NDArray[np.floating] | None
     if setpoint is not None:
         if not isinstance(module, ConstantActor):
             raise ValueError(f"{path.name}: a set point was given for an actor that depends on its observation")
-        exact = torch.as_tensor(np.clip(np.asarray(setpoint, dtype=np.float32), -1.0, 1.0))
+        exact = torch.as_tensor(_action(setpoint))
         off = float(torch.max(torch.abs(exact - module.constant))) if exact.shape == module.constant.shape else np.inf
         if off > SETPOINT_TOLERANCE:
             raise ValueError(f"{path.name}: run.json's set point is {off:.3g} from the snapshot's constant")
@@ -114,7 +120,7 @@ def parity(actor: Actor, path: Path, n: int = PARITY_SAMPLES, setpoint: NDArray[
     with torch.no_grad():
         ref = actor.eval()(torch.as_tensor(obs)).numpy()
     if setpoint is not None:
-        ref = np.broadcast_to(np.clip(np.asarray(setpoint, dtype=np.float32), -1.0, 1.0), ref.shape)
+        ref = np.broadcast_to(_action(setpoint), ref.shape)
     sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     out = np.asarray(sess.run(["action"], {"obs": obs})[0])
     return float(np.max(np.abs(out - ref)))
@@ -133,7 +139,7 @@ def export_run(run_dir: Path, out_dir: Path, hidden: tuple[int, ...] | None = No
     for stale in out_dir.glob("policy_*.onnx"):
         stale.unlink()
     # The exact set points the race and the certification ran; older runs lack them.
-    setpoints = {int(k): np.asarray(v, dtype=np.float32) for k, v in summary.get("constants", {}).items()}
+    setpoints = run_constants(summary)
     files: dict[int, tuple[str, str, float]] = {}
     for sid in sorted({int(r["snapshot"]) for r in rows}):
         actor = Actor(hidden)

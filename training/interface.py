@@ -6,7 +6,7 @@ and the evaluation import it, and not each other.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, NamedTuple, Protocol
@@ -69,3 +69,10 @@ class Trained:
     #: Episode ticks spent choosing what to deploy (the archive's racing, a final
     #: re-evaluation), on the selection seeds; not part of the training budget.
     selection_ticks: int = 0
+
+
+def run_constants(run: Mapping[str, Any]) -> dict[int, NDArray[np.float32]]:
+    """run.json's `constants`: snapshot id -> the exact float32 set point the race and the
+    certification ran (an actor's snapshot holds it only to within 0.001 of a bound).
+    Runs older than the field have none."""
+    return {int(k): np.asarray(v, dtype=np.float32) for k, v in (run.get("constants") or {}).items()}

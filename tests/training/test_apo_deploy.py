@@ -21,12 +21,12 @@ def test_a_set_point_is_deployed_as_the_action_the_race_ran() -> None:
         {"snapshot": 9, "weights": [0.75, 0.05, 0.05, 0.05, 0.05, 0.05], "mean": [0.5] * 6, "label": "rl-e9"},
     ]
     obs = random_observations(1)[0]
-    exact = make_deploy(entries, snapshots, (256, 256, 256), "nearest", {"4": AT_BOUND.tolist()})(w)
+    exact = make_deploy(entries, snapshots, (256, 256, 256), "nearest", {4: AT_BOUND})(w)
     np.testing.assert_array_equal(exact.policy.act(obs), AT_BOUND)
     # Without run.json's constants the snapshot's prior stops 0.001 short of the bound.
     short = make_deploy(entries, snapshots, (256, 256, 256), "nearest")(w)
     assert short.policy.act(obs)[3] == pytest.approx(-0.999, abs=1e-6)
-    learned = make_deploy(entries, snapshots, (256, 256, 256), "nearest", {"4": AT_BOUND.tolist()})(
+    learned = make_deploy(entries, snapshots, (256, 256, 256), "nearest", {4: AT_BOUND})(
         np.array(entries[1]["weights"])
     )
     assert learned.label.endswith("rl-e9") and learned.policy.act(obs).shape == (layout.ACTION.size,)

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import json
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import fields
 from typing import Any, get_args, get_type_hints
 
@@ -15,7 +15,7 @@ from training.agent import TorchPolicy
 from training.apo_morl import ApoMorlTrainer, ConstantPolicy, ticks_per_episode
 from training.config import ApoMorlConfig
 from training.evaluate import Deployment
-from training.interface import Trained, TrainRequest
+from training.interface import Trained, TrainRequest, run_constants
 from training.nets import Actor
 
 
@@ -59,7 +59,7 @@ def train(req: TrainRequest) -> Trained:
         trainer.load_checkpoint()
     summary = trainer.run(progress=req.progress)
     entries = summary["archive"]
-    deploy = make_deploy(entries, trainer.state.snapshots, cfg.actor_hidden, "nearest", summary.get("constants"))
+    deploy = make_deploy(entries, trainer.state.snapshots, cfg.actor_hidden, "nearest", run_constants(summary))
     return Trained(
         deploy,
         summary["ticks"],
@@ -106,7 +106,7 @@ def make_deploy(
     snapshots: dict[int, dict[str, torch.Tensor]],
     hidden: tuple[int, ...],
     rule: str,
-    constants: dict[str, list[float]] | None = None,
+    constants: Mapping[int, NDArray[np.float32]] | None = None,
 ) -> Callable[[NDArray[np.float64]], Deployment]:
     """The policy store's two selection rules over an archive.
 
@@ -117,7 +117,7 @@ def make_deploy(
     """
     weights = np.array([e["weights"] for e in entries])
     means = np.array([e["mean"] for e in entries])
-    exact = {int(k): np.asarray(v, dtype=np.float32) for k, v in (constants or {}).items()}
+    exact = dict(constants or {})
     policies: dict[int, TorchPolicy | ConstantPolicy] = {}
     for sid, sd in snapshots.items():
         if int(sid) in exact:
@@ -150,9 +150,7 @@ def reuse_with_utility(req: TrainRequest) -> Trained:
         )
     run = json.loads((run_dir / "run.json").read_text())
     snapshots = torch.load(run_dir / "snapshots.pt", weights_only=True)
-    deploy = make_deploy(
-        run["archive"], snapshots, tuple(run["config"]["actor_hidden"]), "utility", run.get("constants")
-    )
+    deploy = make_deploy(run["archive"], snapshots, tuple(run["config"]["actor_hidden"]), "utility", run_constants(run))
     return Trained(
         deploy,
         int(run["ticks"]),
