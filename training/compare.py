@@ -493,7 +493,10 @@ def compare(
     progress: bool = True,
     rescore_existing: bool = False,
     overrides: dict[str, Any] | None = None,
+    run_missing: bool = True,
 ) -> dict[str, Any]:
+    """Run the missing (algorithm, seed) pairs (unless `run_missing` is off), then write the tables
+    and plots of every finished one: a comparison still under way gets interim tables."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -503,7 +506,8 @@ def compare(
         existing = [p for a in algorithms for s in seeds if (p := raw_path(out_dir, a, s)).exists()]
         for path in tqdm(existing, desc="rescore", unit="run", disable=not progress):
             rescore(path)
-    run_all(algorithms, seeds, budget, out_dir, workers, ray_address, use_ray, progress, overrides)
+    if run_missing:
+        run_all(algorithms, seeds, budget, out_dir, workers, ray_address, use_ray, progress, overrides)
     results = [r for r in load_results(out_dir) if r["algorithm"] in algorithms and r["seed"] in seeds]
     summary = summarise(results)
     header = {

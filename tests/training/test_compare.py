@@ -61,6 +61,21 @@ def test_compare_local_pool(tmp_path: Path) -> None:
     assert again.returncode == 0
 
 
+def test_no_run_writes_interim_tables_from_the_finished_runs_only(tmp_path: Path) -> None:
+    import shutil
+
+    raw = Path(__file__).resolve().parents[2] / "docs" / "results" / "compare_small" / "raw"
+    (tmp_path / "raw").mkdir()
+    for algo in ("scripted", "spea2"):
+        shutil.copy(raw / f"{algo}_seed0.json", tmp_path / "raw")
+    res = _compare(tmp_path, "--no-run")  # asks for apo-morl, scripted and nsga2 on 2 seeds
+    assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-4000:]
+    assert not (tmp_path / "runs").exists()  # nothing trained
+    md = (tmp_path / "results.md").read_text()
+    assert "| scripted | 1 |" in md and "nsga2" not in md.split("## Hypervolume")[1].split("##")[0]
+    assert "| apo-morl | 10 training seeds | 0 | not judged |" in md
+
+
 @pytest.mark.slow
 def test_compare_on_local_ray(tmp_path: Path) -> None:
     pytest.importorskip("ray")
