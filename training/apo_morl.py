@@ -52,7 +52,7 @@ from training.nets import Actor
 from training.preferences import AdaptivePreferences, project_to_simplex_with_floor, sample_episode_weights
 from training.racing import Candidate, Episode, RacingArchive, voronoi_cells
 from training.replay import PrioritizedReplay
-from training.seeds import CERTIFICATION_SEEDS, SELECTION_SEEDS, train_seed
+from training.seeds import CERTIFICATION_SEEDS, REFERENCE_SEEDS, SELECTION_SEEDS, train_seed
 from training.selection_pool import EpisodeResult, PolicySpec, Rollout, SelectionPool, rollout_constant
 from training.setpoints import ScoreModel, best_for, best_in_cell, candidate_pool, latin_hypercube, propose
 
@@ -171,6 +171,12 @@ class ApoMorlTrainer:
         cells = voronoi_cells(self.grid, validation_preferences(cfg.cell_check)) if cfg.cell_check else None
         self.archive = RacingArchive(self.grid, SELECTION_SEEDS, cfg.archive_episodes, cfg.archive_screen, cells=cells)
         self.certify_seeds = CERTIFICATION_SEEDS[: cfg.certify_episodes]
+        if not 0 <= cfg.certify_reference <= len(REFERENCE_SEEDS) or cfg.certify_reference == 1:
+            raise ValueError(
+                f"certify_reference={cfg.certify_reference}: the control variate needs 0 (off) or 2 to "
+                f"{len(REFERENCE_SEEDS)} reference episodes"
+            )
+        self.reference_seeds = REFERENCE_SEEDS[: cfg.certify_reference]
         if cfg.certify_episodes and (
             cfg.certify_episodes > len(CERTIFICATION_SEEDS) or set(self.certify_seeds) & set(self.archive.seeds)
         ):
@@ -261,6 +267,7 @@ class ApoMorlTrainer:
             not self.cfg.certify_episodes
             or cert.report["seeds"] != list(self.certify_seeds)
             or cert.report["estimate_episodes"] != self.cfg.certify_estimate
+            or (cert.report.get("control_variate") or {}).get("reference_seeds", []) != list(self.reference_seeds)
         ):
             cert = None
         self.certification = cert
@@ -627,6 +634,7 @@ class ApoMorlTrainer:
                 self.certify_seeds,
                 self.cfg.certify_estimate,
                 tick,
+                self.reference_seeds,
             )
         finally:
             bar.close()

@@ -27,7 +27,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 from sim_client.layout import OBJECTIVES
-from training.evaluate import calibrated_coverage
 from training.paired import paired_verdict
 from training.seeds import CALIBRATION_SEEDS
 from training.variance import ceiling_share, two_way_split
@@ -99,6 +98,23 @@ def calibration_share(
     return inside, total
 
 
+def expected_inside(ci95: NDArray[np.float64], df: int, fresh: NDArray[np.float64]) -> float:
+    """The share of objectives whose fresh mean a perfectly calibrated stored CI would hold.
+
+    Both means are noisy: the stored one with the sd its CI implies (half-width / t), the
+    fresh one with its sample's sd / sqrt(n). Read off the stored CI rather than its episode
+    count, so that it holds for a control-variate estimate (training.certify) as for a plain one.
+    """
+    from scipy import stats
+
+    stored_sd = np.asarray(ci95, dtype=np.float64) / float(stats.t.ppf(0.975, max(df, 1)))
+    fresh_sd = fresh.std(axis=0, ddof=1) / np.sqrt(len(fresh))
+    sd = np.sqrt(stored_sd**2 + fresh_sd**2)
+    z = np.divide(ci95, sd, out=np.full(len(sd), np.inf), where=sd > 0)
+    # t with the stored estimate's degrees of freedom, as in training.evaluate.calibrated_coverage.
+    return float(np.mean(2.0 * stats.t.cdf(z, max(df, 1)) - 1.0))
+
+
 def assess(
     archive: Path,
     seeds: Sequence[int] = CALIBRATION_SEEDS[:30],
@@ -133,8 +149,12 @@ def assess(
     stored = {e.id: (np.asarray(e.entry.objectives.mean), np.asarray(e.entry.objectives.ci95)) for e in loaded.entries}
     inside, pairs = calibration_share(stored, fresh)
     # What a perfectly calibrated archive would show with this many fresh seeds (both means are noisy).
-    known = [calibrated_coverage(e.entry.episodes, len(seeds)) for e in loaded.entries if e.entry.episodes >= 2]
-    expected = float(np.mean(known)) if len(known) == len(loaded.entries) else None
+    known = [
+        expected_inside(stored[e.id][1], e.entry.episodes - 1, fresh[e.id])
+        for e in loaded.entries
+        if e.entry.episodes >= 2
+    ]
+    expected = float(np.mean(known)) if len(known) == len(loaded.entries) and len(seeds) >= 2 else None
     per_objective_inside = {
         name: float(np.mean([abs(fresh[k].mean(axis=0)[j] - m[j]) <= c[j] for k, (m, c) in stored.items()]))
         for j, name in enumerate(OBJECTIVES)

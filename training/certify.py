@@ -23,6 +23,10 @@ DeployedPolicy, a decision every 5 ticks, the safety filter every tick):
    point, screened the same way (if it collides too, the grid point is left
    out). Not a re-selection on the certification seeds: choosing the best
    survivor on them would make their estimate the winner's again.
+
+With reference seeds (the trainer's default: 200 of `REFERENCE_SEEDS`), the
+scripted set point also runs the held-out seeds and the reference block, and each
+stored estimate is corrected by its shift between the two (`ControlVariate`).
 """
 
 from __future__ import annotations
@@ -36,12 +40,13 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy import stats
 
-from sim_client.layout import N_OBJECTIVES
+from sim_client.layout import N_OBJECTIVES, OBJECTIVES
 from training.evaluate import hypervolume
 from training.interface import run_constants
 from training.racing import mean_ci, mean_kpis
-from training.seeds import CERTIFICATION_ESTIMATE, CERTIFICATION_SEEDS
+from training.seeds import CERTIFICATION_ESTIMATE, CERTIFICATION_SEEDS, REFERENCE_SEEDS
 from training.selection_pool import EpisodeResult, PolicySpec
 
 #: run(spec, weights, seeds) -> one (scores, KPI summary, ticks) per seed, in seed order
@@ -67,16 +72,46 @@ def unit_of(row: Mapping[str, Any]) -> Unit:
     return (int(row["snapshot"]), None if row.get("weight_blind") else int(row["grid"]))
 
 
-def _estimate(eps: Sequence[EpisodeResult], n: int) -> dict[str, Any]:
+@dataclass(frozen=True)
+class ControlVariate:
+    """The scripted set point on the estimate's seeds and on the reference block.
+
+    Every entry runs the same held-out seeds, so an atypical block shifts all their
+    means together (on the default archive of 2026-12-24, wear by about +0.01 on all
+    nine policies, twice the CI's standard error). The scripted set point runs those
+    seeds too, and a reference block that nothing else uses gives its long-run mean; an
+    entry's estimate is then mean(entry - scripted) on the held-out seeds + that
+    long-run mean. It removes the block's shift insofar as the entry shares it with the
+    scripted set point, and it moves every entry by the same amount per objective, so
+    the differences between entries (which the common seeds measure well), the
+    archive's dominance and both selection rules' choices are exactly as before.
+    """
+
+    on_seeds: NDArray[np.float64]  # (estimate seeds, 6): the scripted set point on the entries' seeds
+    reference: NDArray[np.float64]  # (reference seeds, 6)
+
+    @property
+    def shift(self) -> NDArray[np.float64]:
+        """The estimate block's mean minus the reference's, per objective: what is removed."""
+        return np.asarray(self.on_seeds.mean(axis=0) - self.reference.mean(axis=0), dtype=np.float64)
+
+
+def _estimate(eps: Sequence[EpisodeResult], n: int, cv: ControlVariate | None = None) -> dict[str, Any]:
     scores = np.array([e[0] for e in eps[:n]], dtype=np.float64)
     mean, ci = mean_ci(scores)
-    return {
-        "mean": mean.tolist(),
-        "ci95": ci.tolist(),
-        "scores": scores.tolist(),
-        "kpis": mean_kpis([e[1] for e in eps[:n]]),
-        "episodes": len(scores),
-    }
+    out: dict[str, Any] = {"mean": mean.tolist(), "ci95": ci.tolist()}
+    if cv is not None and len(scores) >= 2:
+        d = scores - cv.on_seeds
+        var = d.var(axis=0, ddof=1) / len(d) + cv.reference.var(axis=0, ddof=1) / len(cv.reference)
+        cv_mean = d.mean(axis=0) + cv.reference.mean(axis=0)
+        cv_ci = stats.t.ppf(0.975, len(d) - 1) * np.sqrt(var)
+        out = {
+            "mean": cv_mean.tolist(),
+            "ci95": cv_ci.tolist(),
+            "plain": {"mean": mean.tolist(), "ci95": ci.tolist()},
+        }
+    out.update(scores=scores.tolist(), kpis=mean_kpis([e[1] for e in eps[:n]]), episodes=len(scores))
+    return out
 
 
 def certify_rows(
@@ -87,17 +122,26 @@ def certify_rows(
     seeds: Sequence[int] = CERTIFICATION_SEEDS,
     estimate: int = CERTIFICATION_ESTIMATE,
     progress: Progress | None = None,
+    reference: Sequence[int] = (),
 ) -> Certification:
     """Certify the race's archive rows (RacingArchive.to_dict()) on held-out `seeds`.
 
     `specs` maps every snapshot of `rows` to its policy; `scripted` is the snapshot id
     and spec of the scripted set point, the fallback (run only if a fallback is needed,
-    unless it is already in the archive).
+    unless it is already in the archive). With `reference` seeds, the scripted set point
+    also runs on them and on `seeds`, and every estimate uses it as a control variate
+    (ControlVariate); without, an estimate is the plain mean of the held-out episodes.
     """
     seeds = tuple(int(s) for s in seeds)
     if not 2 <= estimate <= len(seeds):
         raise ValueError(f"need 2 <= estimate ({estimate}) <= certification episodes ({len(seeds)})")
     race_seeds = sorted({int(s) for r in rows for s in r.get("seeds", [])})
+    reference = tuple(int(s) for s in reference)
+    if reference and (set(reference) & (set(seeds) | set(race_seeds)) or len(reference) < 2):
+        raise ValueError(
+            f"the control variate's reference block ({len(reference)} seeds) must hold at least 2 seeds "
+            "that neither the certification nor the race uses"
+        )
     if set(race_seeds) & set(seeds):
         raise ValueError(
             f"certification seeds overlap the race's ({sorted(set(race_seeds) & set(seeds))[:5]} ...): "
@@ -109,32 +153,44 @@ def certify_rows(
     scripted_sid, scripted_spec = scripted
     scripted_unit: Unit = (scripted_sid, None)
     planned = len(units) * len(seeds)
+    if reference:
+        planned += len(reference) + (0 if scripted_unit in units else len(seeds))
     done = 0
     episodes: dict[Unit, list[EpisodeResult]] = {}
 
-    def measure(unit: Unit, spec: PolicySpec, weights: NDArray[np.float64]) -> None:
+    def measure(spec: PolicySpec, weights: NDArray[np.float64], on: Sequence[int] = seeds) -> list[EpisodeResult]:
         nonlocal done
         out: list[EpisodeResult] = []
-        for ep in run(spec, weights, seeds):
+        for ep in run(spec, weights, on):
             out.append(ep)
             done += 1
             if progress is not None:
                 progress(done, planned)
-        if len(out) != len(seeds):
-            raise RuntimeError(f"the runner returned {len(out)} episodes for {len(seeds)} seeds")
-        episodes[unit] = out
+        if len(out) != len(on):
+            raise RuntimeError(f"the runner returned {len(out)} episodes for {len(on)} seeds")
+        return out
 
     equal = np.full(N_OBJECTIVES, 1.0 / N_OBJECTIVES)
     for unit, held in units.items():
         sid, g = unit
-        measure(unit, specs[sid], equal if g is None else np.asarray(held[0]["weights"], dtype=np.float64))
+        episodes[unit] = measure(specs[sid], equal if g is None else np.asarray(held[0]["weights"], dtype=np.float64))
+    cv: ControlVariate | None = None
+    ref_eps: list[EpisodeResult] = []
+    if reference:
+        if scripted_unit not in episodes:
+            episodes[scripted_unit] = measure(scripted_spec, equal)
+        ref_eps = measure(scripted_spec, equal, reference)
+        cv = ControlVariate(
+            np.array([e[0] for e in episodes[scripted_unit][:estimate]], dtype=np.float64),
+            np.array([e[0] for e in ref_eps], dtype=np.float64),
+        )
 
     def collisions(unit: Unit) -> list[int]:
         return [int(k["collisions"]) for _, k, _ in episodes[unit]]
 
     def unit_report(unit: Unit, label: str, grids: list[int], race: Mapping[str, Any] | None) -> dict[str, Any]:
         hits = collisions(unit)
-        est = _estimate(episodes[unit], estimate)
+        est = _estimate(episodes[unit], estimate, cv)
         rep: dict[str, Any] = {
             "snapshot": unit[0],
             "conditioning": unit[1],
@@ -154,7 +210,7 @@ def certify_rows(
 
     def certified_row(base: Mapping[str, Any], unit: Unit, race: Mapping[str, Any] | None) -> dict[str, Any]:
         row = dict(base)
-        row.update(_estimate(episodes[unit], estimate))
+        row.update(_estimate(episodes[unit], estimate, cv))
         row["seeds"] = list(seeds[:estimate])
         row["collisions"] = sum(collisions(unit))
         row["certification"] = {"seeds": list(seeds), "episodes": len(seeds), "collisions": row["collisions"]}
@@ -185,7 +241,7 @@ def certify_rows(
     if fallback_grids:
         if scripted_unit not in episodes:
             planned += len(seeds)
-            measure(scripted_unit, scripted_spec, equal)
+            episodes[scripted_unit] = measure(scripted_spec, equal)
         scripted_report = unit_report(scripted_unit, SCRIPTED_LABEL, fallback_grids, None)
         if scripted_report["certified"]:
             uses_scripted = True
@@ -219,8 +275,15 @@ def certify_rows(
         "fallback_grids": fallback_grids if uses_scripted else [],
         "scripted": scripted_report,
         "left_out": left_out,
-        "episodes": sum(len(v) for v in episodes.values()),
-        "ticks": int(sum(e[2] for v in episodes.values() for e in v)),
+        "control_variate": None
+        if cv is None
+        else {
+            "reference_seeds": list(reference),
+            "reference_mean": cv.reference.mean(axis=0).tolist(),
+            "shift_removed": cv.shift.tolist(),
+        },
+        "episodes": sum(len(v) for v in episodes.values()) + len(ref_eps),
+        "ticks": int(sum(e[2] for v in [*episodes.values(), ref_eps] for e in v)),
         "hypervolume": hypervolume(points, mc_samples=0).moocore if len(points) else 0.0,
     }
     return Certification(certified, report, uses_scripted)
@@ -242,6 +305,7 @@ def certify_run(
     seeds: Sequence[int] = CERTIFICATION_SEEDS,
     estimate: int = CERTIFICATION_ESTIMATE,
     progress: Progress | None = None,
+    reference: Sequence[int] = REFERENCE_SEEDS,
 ) -> dict[str, Any]:
     """Certify a finished APO-MORL run directory in place; returns the report.
 
@@ -278,7 +342,7 @@ def certify_run(
     pool = SelectionPool(cell_config_for_hash(summary["cell_config_hash"]), workers)
     try:
         cert = certify_rows(
-            race_rows, specs, pool.run_iter, (scripted_sid, ("constant", action)), seeds, estimate, progress
+            race_rows, specs, pool.run_iter, (scripted_sid, ("constant", action)), seeds, estimate, progress, reference
         )
     finally:
         pool.close()
@@ -324,5 +388,12 @@ def format_report(r: Mapping[str, Any]) -> str:
         lines.append(f"fallback: the scripted set point ({verdict}) at {len(s['grids'])} grid points")
     if r["left_out"]:
         lines.append(f"left out (no clean policy): {', '.join(f'g{g:02d}' for g in r['left_out'])}")
+    cv = r.get("control_variate")
+    if cv:
+        shift = ", ".join(f"{o} {x:+.4f}" for o, x in zip(OBJECTIVES, cv["shift_removed"], strict=True))
+        lines.append(
+            f"control variate: the scripted set point on {len(cv['reference_seeds'])} reference seeds; "
+            f"the held-out block's shift removed from every estimate: {shift}"
+        )
     lines.append(f"entries: {r['entries_before']} -> {r['entries_after']}")
     return "\n".join(lines)

@@ -12,7 +12,7 @@ from typing import Annotated
 import typer
 from rich.console import Console
 
-from training.seeds import CERTIFICATION_ESTIMATE
+from training.seeds import CALIBRATION_SEEDS, CERTIFICATION_ESTIMATE
 
 console = Console()
 if not console.is_terminal:
@@ -120,6 +120,15 @@ def certify(
     estimate: Annotated[
         int, typer.Option(min=2, help="Of those, the episodes behind each stored estimate.")
     ] = CERTIFICATION_ESTIMATE,
+    reference: Annotated[
+        int,
+        typer.Option(
+            min=0,
+            max=200,
+            help="Episodes of the scripted set point on the reference block (75000 ..) for the control "
+            "variate; 0 stores plain means.",
+        ),
+    ] = 200,
     workers: Annotated[int, typer.Option(min=1, help="Worker processes.")] = 2,
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
 ) -> None:
@@ -131,12 +140,14 @@ def certify(
     from tqdm import tqdm
 
     from training.certify import certify_run, format_report
-    from training.seeds import CERTIFICATION_SEEDS
+    from training.seeds import CERTIFICATION_SEEDS, REFERENCE_SEEDS
 
     if not (run_dir / "run.json").exists() or not (run_dir / "snapshots.pt").exists():
         raise typer.BadParameter(f"{run_dir} has no run.json and snapshots.pt: train it first", param_hint="RUN_DIR")
     if estimate > episodes:
         raise typer.BadParameter(f"--estimate {estimate} exceeds --episodes {episodes}", param_hint="--estimate")
+    if reference == 1:
+        raise typer.BadParameter("the control variate needs 0 (off) or at least 2 episodes", param_hint="--reference")
     bar = tqdm(desc="certify", unit="episode", disable=not progress, dynamic_ncols=True)
 
     def tick(done: int, total: int) -> None:
@@ -144,7 +155,9 @@ def certify(
         bar.update(done - bar.n)
 
     try:
-        report = certify_run(run_dir, workers, CERTIFICATION_SEEDS[:episodes], estimate, tick)
+        report = certify_run(
+            run_dir, workers, CERTIFICATION_SEEDS[:episodes], estimate, tick, REFERENCE_SEEDS[:reference]
+        )
     finally:
         bar.close()
     console.print(format_report(report))
@@ -208,6 +221,12 @@ def compare(
         list[str] | None,
         typer.Option(help="KEY=VALUE: set an APO-MORL config field for this comparison (training/config.py)."),
     ] = None,
+    run: Annotated[
+        bool,
+        typer.Option(
+            help="Run the missing (algorithm, seed) pairs; --no-run writes the tables of the finished ones only."
+        ),
+    ] = True,
 ) -> None:
     """Every algorithm x seed on one budget: raw JSON, Markdown/CSV tables and PNG plots."""
     _need_train_extra()
@@ -224,7 +243,7 @@ def compare(
     overrides = parse_overrides(apo_set or [])
     command = "apo-morl " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     summary = run_compare(
-        names, list(range(seeds)), budget, out, workers, ray_address, ray, command, progress, rescore, overrides
+        names, list(range(seeds)), budget, out, workers, ray_address, ray, command, progress, rescore, overrides, run
     )
     for algo, row in sorted(summary["algorithms"].items(), key=lambda kv: -kv[1]["hv_mean"]):
         console.print(f"{algo:10s} HV {row['hv_mean']:.4f} ± {row['hv_std']:.4f}  EUM {row['eum_mean']:.4f}")
@@ -238,8 +257,8 @@ def assess(
         typer.Option(
             min=2,
             max=100,
-            help="Fresh seeds (73000 ..) per entry. At 100 a calibrated 30-episode CI covers the fresh mean "
-            "about 92 % of the time; at 30 only about 84 %.",
+            help=f"Fresh seeds ({CALIBRATION_SEEDS[0]} ..) per entry. At 100 a calibrated 30-episode CI "
+            "covers the fresh mean about 92 % of the time; at 30 only about 84 %.",
         ),
     ] = 100,
     workers: Annotated[int, typer.Option(min=1, help="Worker processes.")] = 2,
@@ -251,7 +270,6 @@ def assess(
 
     from training.assess import assess as run_assess
     from training.assess import format_report, write
-    from training.seeds import CALIBRATION_SEEDS
 
     if not (archive / "manifest.json").exists():
         raise typer.BadParameter(f"{archive} has no manifest.json: export a run first", param_hint="ARCHIVE")

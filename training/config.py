@@ -108,6 +108,9 @@ class ApoMorlConfig:
     the race (training.certify); 0 turns the certification off."""
     certify_estimate: int = CERTIFICATION_ESTIMATE
     """of those, how many give each entry's stored mean and CI (all of them: docs/training.md)."""
+    certify_reference: int = 200
+    """episodes of the scripted set point on REFERENCE_SEEDS, the long-run mean of the
+    certification's control variate (training.certify.ControlVariate); 0 stores plain means."""
     checkpoint_every: int = 20
     """episodes between checkpoints."""
     seed: int = 0

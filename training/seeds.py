@@ -10,11 +10,15 @@ also judges it:
   (`RACING_SEEDS`); APO-MORL's certification (training.certify) uses
   20 010 - 20 039 (`CERTIFICATION_SEEDS`), held out from the racing: the
   estimate an entry stores comes from episodes that did not choose it;
+- the certification's reference block: 75 000 - 75 199 (`REFERENCE_SEEDS`), on
+  which only the scripted set point runs, for its long-run mean (the control
+  variate of training.certify);
 - test (the comparison and the calibration check): 60 000 and up, never used
   for anything else. The range 10 000 - 19 999 held the test seeds of the
   first comparison, and 70 000 - 70 099, 71 000 - 71 099 and 72 000 - 72 099 the
-  calibration checks whose collisions were then traced, and 73 000 - 73 099 the one
-  whose calibration misses were; all five are retired rather than reused.
+  calibration checks whose collisions were then traced, 73 000 - 73 099 the one
+  whose calibration misses were, and 74 000 - 74 099 the one on which the
+  certification's control variate was chosen; all six are retired rather than reused.
 """
 
 from __future__ import annotations
@@ -32,14 +36,18 @@ CERTIFICATION_SEEDS: Final = tuple(range(20_010, 20_040))
 #: Every entry runs the same seeds, so a lucky or unlucky set shifts them all together;
 #: 30 shrink that shared shift by sqrt(3) against 10 (docs/training.md).
 CERTIFICATION_ESTIMATE: Final = 30
+#: The scripted set point's reference block for the certification's control variate
+#: (training.certify.ControlVariate): no policy is trained, chosen or judged on it.
+REFERENCE_SEEDS: Final = tuple(range(75_000, 75_200))
 TEST_SEEDS: Final = tuple(range(60_000, 60_100))
 #: The default archive's calibration check: fresh seeds beyond the test range. The blocks
 #: 70 000 - 70 099 (the assessments of 2026-12-19 and 12-20), 71 000 - 71 099 and
 #: 72 000 - 72 099 (both 2026-12-23) had their collisions traced and fixed in the controller,
-#: and 73 000 - 73 099 (2026-12-24) its calibration misses traced to the export (set points
-#: deployed 0.001 inside a bound): a clean run on them would no longer be fresh, so they are
+#: 73 000 - 73 099 (2026-12-24) its calibration misses traced to the export (set points
+#: deployed 0.001 inside a bound), and on 74 000 - 74 099 (2026-12-24) the certification's
+#: control variate was chosen: a clean run on them would no longer be fresh, so they are
 #: retired, like the first comparison's test seeds.
-CALIBRATION_SEEDS: Final = tuple(range(74_000, 74_100))
+CALIBRATION_SEEDS: Final = tuple(range(76_000, 76_100))
 
 
 def train_seed(run_seed: int, index: int) -> int:

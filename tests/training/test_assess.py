@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from sim_client.layout import OBJECTIVES, OBSERVATION
 from tests.service.conftest import make_archive
@@ -67,3 +68,24 @@ def test_versus_scripted_pairs_by_seed_at_the_entry_s_own_weights() -> None:
     # Seed-to-seed spread far larger than the gain of 0.014: a tie.
     wide = {SCRIPTED: base, "faster": base + step + rng.normal(0.0, 0.2, size=(20, 6))}
     assert versus_scripted(wide, {"faster": first})["faster"]["verdict"] == "tie"
+
+
+def test_expected_inside_matches_the_plain_formula_and_a_simulation() -> None:
+    from scipy import stats
+
+    from training.assess import expected_inside
+    from training.evaluate import calibrated_coverage
+
+    rng = np.random.default_rng(3)
+    sd, n_stored, n_fresh = 0.02, 30, 100
+    fresh = rng.normal(0.5, sd, (n_fresh, 6))
+    # A plain 30-episode CI with the fresh sample's sd: close to the t-based formula (0.917).
+    ci = np.full(6, stats.t.ppf(0.975, n_stored - 1) * fresh.std(axis=0, ddof=1).mean() / np.sqrt(n_stored))
+    assert expected_inside(ci, n_stored - 1, fresh) == pytest.approx(calibrated_coverage(n_stored, n_fresh), abs=0.01)
+    # A narrower CI (a control variate's) is held less often by a noisy fresh mean: check by simulation.
+    narrow = ci / 2
+    stored_means = 0.5 + rng.normal(0.0, narrow[0] / stats.t.ppf(0.975, n_stored - 1), 20_000)
+    fresh_means = 0.5 + rng.normal(0.0, sd / np.sqrt(n_fresh), 20_000)
+    simulated = float(np.mean(np.abs(stored_means - fresh_means) <= narrow[0]))
+    assert expected_inside(narrow, n_stored - 1, fresh) == pytest.approx(simulated, abs=0.02)
+    assert simulated < calibrated_coverage(n_stored, n_fresh) - 0.05

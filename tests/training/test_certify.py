@@ -19,6 +19,7 @@ from training.seeds import (
     CALIBRATION_SEEDS,
     CERTIFICATION_SEEDS,
     RACING_SEEDS,
+    REFERENCE_SEEDS,
     SELECTION_SEEDS,
     TEST_SEEDS,
     TRAIN_LIMIT,
@@ -40,13 +41,14 @@ class World:
     def __init__(self, means: dict[int, float]) -> None:
         self.means = means
         self.lucky: dict[int, float] = {}
+        self.shared: dict[int, float] = {}  # seed -> a shift every policy shares on it (an atypical block)
         self.collide: dict[int, set[int]] = {}
         self.runs: list[tuple[int, tuple[int, ...]]] = []
 
     def _scores(self, sid: int, seed: int) -> np.ndarray:
         noise = np.random.default_rng(1000 * sid + seed).normal(0.0, 0.01, 6)
         bonus = self.lucky.get(sid, 0.0) if seed in RACING_SEEDS else 0.0
-        return np.clip(self.means[sid] + bonus + noise, 0.0, 1.0)
+        return np.clip(self.means[sid] + bonus + self.shared.get(seed, 0.0) + noise, 0.0, 1.0)
 
     def race(self, cand: Candidate, g: int | None, seeds: Sequence[int]) -> list[Episode]:
         return [
@@ -68,9 +70,11 @@ def raced(world: World, order: Sequence[int]) -> list[dict[str, Any]]:
     return arch.to_dict()
 
 
-def certify(world: World, rows: list[dict[str, Any]], seeds: Sequence[int] = CERTIFICATION_SEEDS) -> Any:
+def certify(
+    world: World, rows: list[dict[str, Any]], seeds: Sequence[int] = CERTIFICATION_SEEDS, reference: Sequence[int] = ()
+) -> Any:
     specs = {int(r["snapshot"]): ("fake", int(r["snapshot"])) for r in rows}
-    return certify_rows(rows, specs, world.run, (SCRIPTED_SID, ("fake", SCRIPTED_SID)), seeds)
+    return certify_rows(rows, specs, world.run, (SCRIPTED_SID, ("fake", SCRIPTED_SID)), seeds, reference=reference)
 
 
 def test_the_seeds_are_disjoint_from_training_racing_test_and_assess() -> None:
@@ -79,7 +83,7 @@ def test_the_seeds_are_disjoint_from_training_racing_test_and_assess() -> None:
     assert not cert & set(RACING_SEEDS)
     assert SELECTION_SEEDS[:10] == RACING_SEEDS  # the racing's default 10 (archive_episodes)
     assert min(cert) >= TRAIN_LIMIT  # training seeds are below it
-    assert not cert & set(TEST_SEEDS) and not cert & set(CALIBRATION_SEEDS)  # assess: 74 000 ..
+    assert not cert & set(TEST_SEEDS) and not cert & set(CALIBRATION_SEEDS)  # assess: 76 000 ..
     assert tuple(range(20_010, 20_040)) == CERTIFICATION_SEEDS
     # What the racing and the pymoo baselines' re-evaluation take from the band by default.
     from training.baselines.evolutionary import SELECTION_EPISODES
@@ -253,7 +257,7 @@ def test_certify_run_rewrites_a_run_directory_on_real_episodes(tmp_path: Path) -
     _tiny_run(run_dir)
     before = json.loads((run_dir / "run.json").read_text())["archive"]
     seeds = CERTIFICATION_SEEDS[:2]
-    report = certify_run(run_dir, workers=2, seeds=seeds, estimate=2)
+    report = certify_run(run_dir, workers=2, seeds=seeds, estimate=2, reference=REFERENCE_SEEDS[:2])
     run = json.loads((run_dir / "run.json").read_text())
     assert run["archive_race"] == before  # the race's rows, kept
     assert run["certification"]["seeds"] == list(seeds) == report["seeds"]
@@ -264,7 +268,7 @@ def test_certify_run_rewrites_a_run_directory_on_real_episodes(tmp_path: Path) -
         assert row["race"]["mean"] == [0.5] * 6 and row["mean"] != [0.5] * 6
         assert row["snapshot"] in clean or row["label"] == SCRIPTED_LABEL
     # Again: it starts from the race's rows, not from its own output.
-    again = certify_run(run_dir, workers=1, seeds=seeds, estimate=2)
+    again = certify_run(run_dir, workers=1, seeds=seeds, estimate=2, reference=REFERENCE_SEEDS[:2])
     rerun = json.loads((run_dir / "run.json").read_text())
     assert rerun["archive_race"] == before
     assert [r["mean"] for r in rerun["archive"]] == [r["mean"] for r in run["archive"]]  # episodes fixed by seed
@@ -278,7 +282,13 @@ def test_the_trainer_certifies_its_archive_and_export_records_it(tmp_path: Path)
     from training.export import export_run
 
     cfg = ApoMorlConfig(
-        episodes=1, archive_episodes=2, archive_screen=1, certify_episodes=2, certify_estimate=2, actor_hidden=(16, 16)
+        episodes=1,
+        archive_episodes=2,
+        archive_screen=1,
+        certify_episodes=2,
+        certify_estimate=2,
+        certify_reference=2,
+        actor_hidden=(16, 16),
     )
     trainer = ApoMorlTrainer(cfg, tmp_path / "run", CellConfig(time_cap=20.0), workers=1)
     try:
@@ -306,3 +316,67 @@ def test_the_trainer_refuses_certification_seeds_the_race_uses(tmp_path: Path) -
 
     with pytest.raises(ValueError, match="certif"):
         ApoMorlTrainer(ApoMorlConfig(archive_episodes=15, actor_hidden=(16, 16)), tmp_path, workers=1)
+
+
+class CommonWorld(World):
+    """Policies that respond alike to a seed (the cell's arrivals and visits): a shared part of the noise."""
+
+    def _scores(self, sid: int, seed: int) -> np.ndarray:
+        common = np.random.default_rng(seed).normal(0.0, 0.01, 6)
+        own = np.random.default_rng(1000 * sid + seed).normal(0.0, 0.003, 6)
+        return np.asarray(self.means[sid] + self.shared.get(seed, 0.0) + common + own)
+
+
+def test_the_control_variate_removes_a_shift_the_held_out_block_shares() -> None:
+    world = CommonWorld({1: 0.5, 2: 0.6, 3: 0.4, SCRIPTED_SID: 0.45})
+    rows = raced(world, [1, 2, 3])
+    world.shared = {s: 0.02 for s in CERTIFICATION_SEEDS}  # an atypical block, +2 standard deviations
+    plain = certify(world, rows)
+    cv = certify(world, rows, reference=REFERENCE_SEEDS)
+    assert world.runs[-2:] == [(SCRIPTED_SID, CERTIFICATION_SEEDS), (SCRIPTED_SID, REFERENCE_SEEDS)]
+    truth = {1: 0.5, 2: 0.6, 3: 0.4}
+    inside = 0
+    for p, c in zip(plain.rows, cv.rows, strict=True):
+        true = truth[int(c["snapshot"])]
+        # The plain mean carries the block's shift, and its CI misses the truth everywhere.
+        assert np.all(np.abs(np.asarray(p["mean"]) - true - 0.02) < 0.008)
+        assert np.all(np.abs(np.asarray(p["mean"]) - true) > np.asarray(p["ci95"]))
+        # The control variate's is within a quarter of the shift, and its CI mostly holds the truth.
+        assert np.all(np.abs(np.asarray(c["mean"]) - true) < 0.005)
+        inside += int(np.sum(np.abs(np.asarray(c["mean"]) - true) <= np.asarray(c["ci95"])))
+        assert c["plain"] == {"mean": p["mean"], "ci95": p["ci95"]} and c["scores"] == p["scores"]
+    assert inside >= 15  # of 18 pairs
+    # Every entry moves by the same amount per objective: differences, and so both rules' choices, stay.
+    np.testing.assert_allclose(
+        np.diff([r["mean"] for r in cv.rows], axis=0), np.diff([r["mean"] for r in plain.rows], axis=0), atol=1e-12
+    )
+    shift = cv.report["control_variate"]["shift_removed"]
+    assert np.all(np.abs(np.asarray(shift) - 0.02) < 0.008)
+    assert "control variate" in format_report(cv.report) and plain.report["control_variate"] is None
+
+
+def test_the_scripted_fallback_stores_its_reference_mean() -> None:
+    world = World({1: 0.5, 2: 0.6, SCRIPTED_SID: 0.45})
+    rows = raced(world, [1, 2])
+    world.collide = {1: {CERTIFICATION_SEEDS[5]}, 2: {CERTIFICATION_SEEDS[6]}}
+    cert = certify(world, rows, reference=REFERENCE_SEEDS[:50])
+    assert cert.uses_scripted and all(r["label"] == SCRIPTED_LABEL for r in cert.rows)
+    ref = np.array([world._scores(SCRIPTED_SID, s) for s in REFERENCE_SEEDS[:50]])
+    for r in cert.rows:
+        np.testing.assert_allclose(r["mean"], ref.mean(axis=0), atol=1e-12)
+    # The scripted set point ran once on the held-out seeds and once on the reference block.
+    assert world.runs.count((SCRIPTED_SID, CERTIFICATION_SEEDS)) == 1
+
+
+@pytest.mark.parametrize("reference", [CERTIFICATION_SEEDS[:5], RACING_SEEDS[:3], REFERENCE_SEEDS[:1]])
+def test_a_reference_block_that_overlaps_or_is_too_small_is_refused(reference: Sequence[int]) -> None:
+    world = World({1: 0.5, SCRIPTED_SID: 0.45})
+    with pytest.raises(ValueError, match="reference block"):
+        certify(world, raced(world, [1]), reference=reference)
+
+
+def test_the_reference_block_is_disjoint_from_every_other_seed_range() -> None:
+    ref = set(REFERENCE_SEEDS)
+    assert len(ref) == 200
+    for other in (SELECTION_SEEDS, TEST_SEEDS, CALIBRATION_SEEDS, range(TRAIN_LIMIT)):
+        assert not ref & set(other)

@@ -75,6 +75,13 @@ def test_other_certification_settings_or_grid_are_not_taken_from_the_checkpoint(
     off = _trainer(out, certify_episodes="0")
     off.load_checkpoint()
     assert off.certification is None
+    # Another reference block for the control variate (smoke runs use 2 seeds) is another estimate too.
+    same = _trainer(out)
+    same.load_checkpoint()
+    assert same.certification is not None
+    other_reference = _trainer(out, certify_reference="3")
+    other_reference.load_checkpoint()
+    assert other_reference.certification is None
     with pytest.raises(ValueError, match="'coarse' archive grid, this run asks for 'full'"):
         _trainer(out, grid="full").load_checkpoint()
 

@@ -33,7 +33,7 @@ def config_for(req: TrainRequest) -> ApoMorlConfig:
         # The coarse grid (7), offered 3 at a time: rotation, full final round and cells all run.
         cfg.grid, cfg.archive_round = "coarse", 3
         cfg.setpoint_initial, cfg.setpoint_batch, cfg.distill_steps, cfg.critic_warmup = 2, 2, 50, 20
-        cfg.certify_episodes, cfg.certify_estimate = 2, 2
+        cfg.certify_episodes, cfg.certify_estimate, cfg.certify_reference = 2, 2, 2
     return apply_overrides(cfg, req.overrides)
 
 
