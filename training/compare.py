@@ -28,7 +28,6 @@ from scipy import stats
 from sim_client.layout import OBJECTIVES
 from training.algorithms import DEPENDS
 from training.bars import RULES, judge, markdown
-from training.evaluate import calibrated_coverage
 from training.paired import ALPHA, paired_verdict
 from training.runs import rescore, run_one
 
@@ -171,9 +170,13 @@ def calibration(run: dict[str, Any], stored_n: int | None = None) -> dict[str, A
     """Share of (deployed archive entry x objective) whose test mean lies inside the stored 95 % CI.
 
     Needs the run's stored estimates (APO-MORL's archive); None otherwise. `expected` is that share
-    for a perfectly calibrated archive (`calibrated_coverage`), when it is known how many episodes
-    each stored estimate came from: its own count, else the run's certification, else `stored_n`.
+    for a perfectly calibrated archive (training.assess.expected_inside: read off each stored CI
+    and the test episodes' spread, so it holds for a control-variate estimate too), when it is
+    known how many episodes each stored estimate came from: its own count, else the run's
+    certification, else `stored_n`.
     """
+    from training.assess import expected_inside
+
     stored = run.get("info", {}).get("stored_estimates")
     if not stored:
         return None
@@ -195,7 +198,8 @@ def calibration(run: dict[str, Any], stored_n: int | None = None) -> dict[str, A
         inside += int(np.sum((fresh >= lo) & (fresh <= hi)))
         total += fresh.size
         n = est.get("episodes") or stored_n
-        coverage.append(calibrated_coverage(int(n), scores.shape[1]) if n and n >= 2 else None)
+        ok = n and n >= 2 and len(scores[i]) >= 2
+        coverage.append(expected_inside(np.asarray(est["ci95"]), int(n) - 1, scores[i]) if ok else None)
     known = [c for c in coverage if c is not None]
     expected = float(np.mean(known)) if known and len(known) == len(coverage) else None
     return {"inside": inside, "pairs": total, "share": inside / total if total else None, "expected": expected}

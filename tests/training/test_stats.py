@@ -48,7 +48,7 @@ def test_a_calibrated_archive_shows_the_expected_coverage_not_95_percent() -> No
     # Simulated, perfectly calibrated: the observed share matches the expectation.
     cal = calibration(_calibrated_run(np.random.default_rng(1), 30, 10, entries=400))
     assert cal is not None and cal["pairs"] == 2400
-    assert cal["expected"] == pytest.approx(calibrated_coverage(30, 10))
+    assert cal["expected"] == pytest.approx(calibrated_coverage(30, 10), abs=0.02)
     assert cal["share"] == pytest.approx(cal["expected"], abs=0.03)
     # Without a stored episode count there is no expectation to print.
     run = _calibrated_run(np.random.default_rng(2), 30, 10, entries=3)
