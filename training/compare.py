@@ -198,8 +198,10 @@ def calibration(run: dict[str, Any], stored_n: int | None = None) -> dict[str, A
         inside += int(np.sum((fresh >= lo) & (fresh <= hi)))
         total += fresh.size
         n = est.get("episodes") or stored_n
-        ok = n and n >= 2 and len(scores[i]) >= 2
-        coverage.append(expected_inside(np.asarray(est["ci95"]), int(n) - 1, scores[i]) if ok else None)
+        if n is not None and int(n) >= 2 and len(scores[i]) >= 2:
+            coverage.append(expected_inside(np.asarray(est["ci95"]), int(n) - 1, scores[i]))
+        else:
+            coverage.append(None)
     known = [c for c in coverage if c is not None]
     expected = float(np.mean(known)) if known and len(known) == len(coverage) else None
     return {"inside": inside, "pairs": total, "share": inside / total if total else None, "expected": expected}
