@@ -87,6 +87,9 @@ OFF_REPLAN: Final = 0.08
 #: hover point passes, when it overshoots from motion (Cell.step brakes it harder).
 #: The smallest clearance a policy can set is 35 mm, so no planned target is below it.
 FLOOR_GAP: Final = 0.01
+#: A transport goes back up over the parts under it once they need this much (m) more
+#: height than it flies at: 30 mm of the smallest clearance are still left below the margin.
+RAISE_MARGIN: Final = 0.005
 #: Cost that puts last a jaw yaw whose wrist would run out of range during the pick,
 #: the points along the pick at which that is checked, and the joint step (rad) between
 #: two of them that means the IK had to jump to another turn (see _wrist_runs_out).
@@ -275,6 +278,7 @@ class PickPlaceController:
         self._speed_phase = ""
         self._scale = 1.0
         self.lifts_raised = 0  # lifts re-targeted higher for a part that came into view
+        self.transports_raised = 0  # transports sent back up over a part that came into view
 
     # --- kinematic helpers -------------------------------------------------------
     def _ik(self, pos: Vec, yaw: float, q_ref: Vec) -> Vec:
@@ -545,8 +549,14 @@ class PickPlaceController:
         # Proportional far from the target, square-root braking curve near it, so the
         # commanded speed can always be shed within half the acceleration limit.
         brake = np.sqrt(0.5 * ACCEL_LIMIT * s * np.abs(err))
-        pull = np.sign(err) * np.minimum(TRACK_GAIN * np.abs(err), brake)
-        qd = qd_belt + np.clip(pull, -0.8 * vmax, 0.8 * vmax)
+        # One factor for every joint, so the pull keeps the error's joint-space direction. A
+        # limit applied joint by joint bends the Cartesian path: under a near stop (3 % speed,
+        # a person 0.45 m away) it walked the finger tips 11 mm sideways during a descent,
+        # onto a cube's edge (seed 93 004, docs/sim.md).
+        gain = TRACK_GAIN * np.abs(err)
+        room = np.minimum(brake, 0.8 * vmax)
+        factor = min(1.0, float(np.min(room[gain > 0] / gain[gain > 0], initial=1.0)))
+        qd = qd_belt + TRACK_GAIN * err * factor
         # Scale the whole joint velocity, not each joint on its own: clipping one joint
         # bends the Cartesian direction, and under a reduced speed that took the finger
         # tips down into the belt while the arm fell behind a part.
@@ -795,6 +805,15 @@ class PickPlaceController:
                 # Set down with the jaws along y whatever the part's symmetry: the slot
                 # rows leave room for the open fingers only in that direction.
                 job.yaw = self._tool_yaw(specs.PLACE_YAW, math.pi, s.q_setpoint, above)
+        elif self.phase == "transport" and self._transport_z(s, cfg) > float(job.lift_target[2]) + RAISE_MARGIN:
+            # A part came into view while the arm carried this one low over the belt (a
+            # slow-down near a person can hold it there for seconds): rise straight up over
+            # it first, as a lift does, then go on. The margin keeps the tracks' running
+            # height means, which drift by a millimetre, from stopping every transport.
+            job.lift_target = np.array([s.tcp_pos[0], s.tcp_pos[1], self._transport_z(s, cfg)])
+            self.transports_raised += 1
+            self.phase = "lift"
+            q = self._ik(job.lift_target, job.yaw, s.q_setpoint)
         elif self.phase == "transport":
             q = self._ik(above, job.yaw, s.q_setpoint)
             if remaining < 1.5 * self.ctrl_dt:

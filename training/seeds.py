@@ -13,12 +13,13 @@ also judges it:
 - the certification's reference block: 75 000 - 75 199 (`REFERENCE_SEEDS`), on
   which only the scripted set point runs, for its long-run mean (the control
   variate of training.certify);
-- test (the comparison and the calibration check): 60 000 and up, never used
-  for anything else. The range 10 000 - 19 999 held the test seeds of the
-  first comparison, and 70 000 - 70 099, 71 000 - 71 099 and 72 000 - 72 099 the
-  calibration checks whose collisions were then traced, 73 000 - 73 099 the one
-  whose calibration misses were, and 74 000 - 74 099 the one on which the
-  certification's control variate was chosen; all six are retired rather than reused.
+- test (the comparison and the calibration check): 61 000 and up, never used
+  for anything else. Retired rather than reused: 10 000 - 19 999 (the first
+  comparison's test seeds), 60 000 - 60 099 (the interim comparison of
+  2026-12-24, whose one collision was traced), 70 000 - 70 099, 71 000 - 71 099
+  and 72 000 - 72 099 (calibration checks whose collisions were traced),
+  73 000 - 73 099 (one whose calibration misses were) and 74 000 - 74 099 (the
+  one on which the certification's control variate was chosen).
 """
 
 from __future__ import annotations
@@ -39,7 +40,9 @@ CERTIFICATION_ESTIMATE: Final = 30
 #: The scripted set point's reference block for the certification's control variate
 #: (training.certify.ControlVariate): no policy is trained, chosen or judged on it.
 REFERENCE_SEEDS: Final = tuple(range(75_000, 75_200))
-TEST_SEEDS: Final = tuple(range(60_000, 60_100))
+#: The comparison's test seeds. 60 000 - 60 099 held them until 2026-12-25: a collision on
+#: 60 007 was traced and fixed in the controller (docs/sim.md), so the block is retired.
+TEST_SEEDS: Final = tuple(range(61_000, 61_100))
 #: The default archive's calibration check: fresh seeds beyond the test range. The blocks
 #: 70 000 - 70 099 (the assessments of 2026-12-19 and 12-20), 71 000 - 71 099 and
 #: 72 000 - 72 099 (both 2026-12-23) had their collisions traced and fixed in the controller,

@@ -186,3 +186,19 @@ def test_the_jaws_do_not_open_onto_a_neighbouring_part() -> None:
 
     assert abs(math.sin(yaw_chosen(neighbour=False))) > 0.99  # alone: the jaws close along the belt (y)
     assert abs(math.cos(yaw_chosen(neighbour=True))) > 0.99  # beside the prism: across it (x)
+
+
+@pytest.mark.parametrize("speed", [0.03, 0.3, 1.0])
+def test_the_servo_pulls_along_the_error_in_joint_space(speed: float) -> None:
+    # A descent with a wrist turn: the joints' errors differ in size. Limiting each joint's pull on its own
+    # bent the path; under a near stop (3 %) it walked the finger tips 11 mm sideways, onto a
+    # cube's edge (seed 93 004). The pull keeps the error's direction, within every joint's limit.
+    ctl = PickPlaceController(DT)
+    sensed = _sensed(ctl, tracks={})
+    start = kin.forward(ctl.q_ready)[:3, 3]
+    q, qd = ctl._servo(start - np.array([0.0, 0.0, 0.12]), 0.0, 0.0, np.full(6, speed), sensed)
+    err = q - sensed.q_setpoint
+    assert np.ptp(np.abs(err)) > 0.05, "the joints' errors should differ for this test to mean anything"
+    cos = float(qd @ err / (np.linalg.norm(qd) * np.linalg.norm(err)))
+    assert cos > 0.99999, f"the pull left the error's direction (cos {cos:.6f})"
+    assert np.all(np.abs(qd) <= 0.8 * max(speed, 0.05) * math.pi + 1e-9)

@@ -2,9 +2,11 @@
 
 Set points 7 and 8 of the default run collided on held-out seeds and were removed from
 the archive (training/certify.py); set points 2 and 13 collided on the assessment's
-fresh seeds. Traced with `apo-morl sim sweep`-style episodes, each collision had a cause
-in the controller, not in the set point; these episodes replay them (docs/sim.md,
-"Recovering from a failed pick", "Passing over parts", "The wrist's range").
+fresh seeds; a set point of the interim comparison collided on test seed 60 007, and one
+of a sweep's set points on seed 93 004. Traced with `apo-morl sim sweep`-style episodes,
+each collision had a cause in the controller, not in the set point; these episodes replay
+them (docs/sim.md, "Recovering from a failed pick", "Passing over parts", "The wrist's
+range", "A part that comes into view during a transport", "The servo's direction").
 """
 
 from __future__ import annotations
@@ -27,6 +29,10 @@ MIDDLE = (-0.0930, -0.7740, 0.2191, -1.0, -1.0)
 SLOWEST = (-0.9990000128746033, -0.8967347741127014, -0.36679336428642273, -0.9960976839065552, -0.9990000128746033)
 #: Set point 6 of the default run (slow arm, precision and wear first), as its ONNX graph gives it.
 SLOW_PRECISE = (-0.9990000128746033, -0.6037798523902893, -0.18455281853675842, -0.9990000128746033, -0.854904294013977)
+#: Set point 5 of the comparison's training seed 1 (slow arm, 35 mm clearance, belt at 0.44 m/s).
+SLOW_LOW = (-0.958, -0.600, 0.694, -1.0, -0.674)
+#: Point 34 of `apo-morl sim sweep --points 40 --seeds 6 --seed 93000` (fast arm, strong grip).
+FAST_STRONG = (0.9855743646621704, -0.6715487241744995, -0.5087021589279175, 0.4766080379486084, -0.4593378007411957)
 
 
 def _episode(action: tuple[float, ...], seed: int) -> Cell:
@@ -124,5 +130,27 @@ def test_a_lift_rises_over_a_part_that_comes_into_view_under_it() -> None:
     # the medium table and lay in the next slot, and the next prism came down on the cube.
     cell = _episode(SLOW_PRECISE, 72020)
     assert cell.controller.lifts_raised > 0, "no lift sees a new part any more: this test needs another seed"
+    assert cell.kpi.collisions == 0, dict(cell.kpi.collision_kinds)
+    assert cell.kpi.placed_ok == 12
+
+
+def test_a_transport_rises_over_a_part_that_comes_into_view_under_it() -> None:
+    # Only the held part was tracked at the lift, so the transport flew 54 mm high. A
+    # person stood within 0.78 m for 3.5 s and the arm crawled while the belt ran on; a
+    # part arrived under it, and when the person left the arm went on at full speed and
+    # its finger pressed the part into the belt with 41 N (test seed 60 007 of the
+    # comparison, since retired). A transport now goes back up over such a part first.
+    cell = _episode(SLOW_LOW, 60007)
+    assert cell.controller.transports_raised > 0, "no transport sees a new part any more: this test needs another seed"
+    assert cell.kpi.collisions == 0, dict(cell.kpi.collision_kinds)
+    assert cell.kpi.placed_ok == 12
+
+
+def test_a_descent_under_a_near_stop_stays_over_the_part() -> None:
+    # A person 0.45 m away held the arm at 3 % speed through a whole descent onto a cube
+    # (fast arm, strong grip). The servo limited each joint's pull on its own, which bent
+    # the path: the finger tips walked 11 mm sideways and the right finger came down on
+    # the cube's edge (35 N, sweep seed 93 004). The pull now keeps the error's direction.
+    cell = _episode(FAST_STRONG, 93004)
     assert cell.kpi.collisions == 0, dict(cell.kpi.collision_kinds)
     assert cell.kpi.placed_ok == 12
