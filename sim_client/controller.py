@@ -90,6 +90,9 @@ FLOOR_GAP: Final = 0.01
 #: A transport goes back up over the parts under it once they need this much (m) more
 #: height than it flies at: 30 mm of the smallest clearance are still left below the margin.
 RAISE_MARGIN: Final = 0.005
+#: Below this TCP speed (m/s) such a transport first rises straight up; above it, it only
+#: raises its end point (a crawl under a person is about 0.01 m/s, a transport 0.3-1).
+RAISE_SPEED: Final = 0.05
 #: Cost that puts last a jaw yaw whose wrist would run out of range during the pick,
 #: the points along the pick at which that is checked, and the joint step (rad) between
 #: two of them that means the IK had to jump to another turn (see _wrist_runs_out).
@@ -765,6 +768,11 @@ class PickPlaceController:
                 job.lift_target[2] = self._transport_z(s, cfg)
         return None
 
+    @staticmethod
+    def _tcp_speed(s: Sensed) -> float:
+        """Speed (m/s) of the TCP the set point commands."""
+        return float(np.linalg.norm(kin.jacobian(s.q_setpoint)[:3] @ s.qd_setpoint))
+
     def _transport_z(self, s: Sensed, cfg: Settings) -> float:
         """TCP height at which the held part's bottom clears, by the clearance, the parts
         on the belt and those on any station (the way to a rear table passes over a front one)."""
@@ -806,14 +814,21 @@ class PickPlaceController:
                 # rows leave room for the open fingers only in that direction.
                 job.yaw = self._tool_yaw(specs.PLACE_YAW, math.pi, s.q_setpoint, above)
         elif self.phase == "transport" and self._transport_z(s, cfg) > float(job.lift_target[2]) + RAISE_MARGIN:
-            # A part came into view while the arm carried this one low over the belt (a
-            # slow-down near a person can hold it there for seconds): rise straight up over
-            # it first, as a lift does, then go on. The margin keeps the tracks' running
-            # height means, which drift by a millimetre, from stopping every transport.
-            job.lift_target = np.array([s.tcp_pos[0], s.tcp_pos[1], self._transport_z(s, cfg)])
+            # A part came into view under the carried one: fly higher. A slow arm (a person
+            # near held it low over the belt for seconds) first rises straight up over it, as
+            # a lift does. A fast one keeps its move, only to a higher end: a straight rise
+            # planned from full speed overshoots in joint space, and it swept the gripper
+            # down onto the table (seed 20 019).
+            lift_z = self._transport_z(s, cfg)
             self.transports_raised += 1
-            self.phase = "lift"
-            q = self._ik(job.lift_target, job.yaw, s.q_setpoint)
+            if self._tcp_speed(s) < RAISE_SPEED:
+                job.lift_target = np.array([s.tcp_pos[0], s.tcp_pos[1], lift_z])
+                self.phase = "lift"
+                q = self._ik(job.lift_target, job.yaw, s.q_setpoint)
+            else:
+                job.lift_target[2] = lift_z
+                above[2] = max(above[2], lift_z)
+                q = self._ik(above, job.yaw, s.q_setpoint)
         elif self.phase == "transport":
             q = self._ik(above, job.yaw, s.q_setpoint)
             if remaining < 1.5 * self.ctrl_dt:

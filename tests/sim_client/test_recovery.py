@@ -31,6 +31,8 @@ SLOWEST = (-0.9990000128746033, -0.8967347741127014, -0.36679336428642273, -0.99
 SLOW_PRECISE = (-0.9990000128746033, -0.6037798523902893, -0.18455281853675842, -0.9990000128746033, -0.854904294013977)
 #: Set point 5 of the comparison's training seed 1 (slow arm, 35 mm clearance, belt at 0.44 m/s).
 SLOW_LOW = (-0.958, -0.600, 0.694, -1.0, -0.674)
+#: Set point 3 of the default run of 2026-12-25 at cecf304 (medium speed, weakest grip, belt slow).
+MEDIUM_WEAK = (0.16878405213356018, -1.0, -0.5607458353042603, -1.0, -1.0)
 #: Point 34 of `apo-morl sim sweep --points 40 --seeds 6 --seed 93000` (fast arm, strong grip).
 FAST_STRONG = (0.9855743646621704, -0.6715487241744995, -0.5087021589279175, 0.4766080379486084, -0.4593378007411957)
 
@@ -152,5 +154,16 @@ def test_a_descent_under_a_near_stop_stays_over_the_part() -> None:
     # the path: the finger tips walked 11 mm sideways and the right finger came down on
     # the cube's edge (35 N, sweep seed 93 004). The pull now keeps the error's direction.
     cell = _episode(FAST_STRONG, 93004)
+    assert cell.kpi.collisions == 0, dict(cell.kpi.collision_kinds)
+    assert cell.kpi.placed_ok == 12
+
+
+def test_a_fast_transport_raised_over_a_new_part_keeps_its_move() -> None:
+    # The first version of the transport's rise (above) turned a full-speed transport into
+    # a straight rise at once; planned from 0.6 m/s, the joint move overshot and swept the
+    # gripper down onto the table (certification seed 20 019). A fast transport now only
+    # raises its end point.
+    cell = _episode(MEDIUM_WEAK, 20019)
+    assert cell.controller.transports_raised > 0, "no transport sees a new part any more: this test needs another seed"
     assert cell.kpi.collisions == 0, dict(cell.kpi.collision_kinds)
     assert cell.kpi.placed_ok == 12
