@@ -64,7 +64,7 @@ def test_compare_local_pool(tmp_path: Path) -> None:
 def test_no_run_writes_interim_tables_from_the_finished_runs_only(tmp_path: Path) -> None:
     import shutil
 
-    raw = Path(__file__).resolve().parents[2] / "docs" / "results" / "compare_small" / "raw"
+    raw = Path(__file__).resolve().parents[2] / "docs" / "results" / "compare_small_interim_1225" / "raw"
     (tmp_path / "raw").mkdir()
     for algo in ("scripted", "spea2"):
         shutil.copy(raw / f"{algo}_seed0.json", tmp_path / "raw")
