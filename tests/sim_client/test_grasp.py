@@ -169,11 +169,13 @@ def test_a_fast_descent_onto_a_moving_belt_stops_at_the_grasp_height() -> None:
 def test_a_rolled_over_cube_is_grasped_without_pressing_it_into_the_belt() -> None:
     """Issue 11, seed 70 009: the default archive's set point g09, the person nearby.
 
-    The reduced speed slows the arm while its fingers are down beside a cube on the
-    moving belt; the cube runs into a finger and rolls onto a side face. The camera
+    The reduced speed slowed the arm while its fingers were down beside a cube on the
+    moving belt; the cube ran into a finger and rolled onto a side face. The camera
     read the heading of the cube's now vertical x axis as its yaw, the jaws came down
     40 degrees off, and the finger pressed the cube into the belt with 86 N (a
-    collision). Read by its footprint, the cube is taken cleanly.
+    collision). Read by its footprint, the cube is taken cleanly. The servo's fix of
+    2026-12-25 keeps the fingers off that cube, so the episode no longer rolls it by
+    itself: every cube is laid on a side face as it enters the belt instead.
     """
     from sim_client.control import DeployedPolicy
     from sim_client.sweep import _Constant
@@ -182,13 +184,23 @@ def test_a_rolled_over_cube_is_grasped_without_pressing_it_into_the_belt() -> No
     runner = DeployedPolicy(cell)
     policy = _Constant(np.array([-0.093, -0.774, 0.219, -0.999, -0.999], dtype=np.float32))
     runner.reset(70009)
-    tipped: set[int] = set()
+    cubes = {p.index for p in cell.parts if len(set(np.round(p.spec.dims, 4))) == 1}
+    rolled: set[int] = set()
+    stood: set[int] = set()  # cubes seen on the belt with their x axis vertical
     while True:
-        result = runner.tick(policy).result
         for p in cell.parts:
-            if p.state == "belt" and abs(cell.part_pose(p.index)[2][2, 2]) < 0.1:
-                tipped.add(p.index)
+            if p.index in rolled and p.state == "belt" and abs(cell.part_pose(p.index)[2][2, 0]) > 0.9:
+                stood.add(p.index)
+            if p.index in cubes and p.index not in rolled and p.state == "belt":
+                a = cell._obj_qadr[p.index]
+                w, z = cell.data.qpos[a + 3], cell.data.qpos[a + 6]  # the spawn yaw's half angle
+                c = math.sqrt(0.5)  # a quarter turn about the cube's y axis, after the yaw: its x axis stands up
+                cell.data.qpos[a + 3 : a + 7] = (w * c, -z * c, w * c, z * c)
+                rolled.add(p.index)
+        result = runner.tick(policy).result
         if result.terminated or result.truncated:
             break
-    assert tipped, "the episode no longer rolls a part over: this test needs another seed"
+    assert len(stood) >= 3, f"only {len(stood)} cubes rode the belt on a side face: too few to test anything"
+    assert all(cell.parts[i].state == "placed" for i in stood), [cell.parts[i].state for i in stood]
     assert cell.kpi.collisions == 0, dict(cell.kpi.collision_kinds)
+    assert cell.kpi.placed_ok >= 10
