@@ -136,18 +136,6 @@ def test_a_lift_rises_over_a_part_that_comes_into_view_under_it() -> None:
     assert cell.kpi.placed_ok == 12
 
 
-def test_a_transport_rises_over_a_part_that_comes_into_view_under_it() -> None:
-    # Only the held part was tracked at the lift, so the transport flew 54 mm high. A
-    # person stood within 0.78 m for 3.5 s and the arm crawled while the belt ran on; a
-    # part arrived under it, and when the person left the arm went on at full speed and
-    # its finger pressed the part into the belt with 41 N (test seed 60 007 of the
-    # comparison, since retired). A transport now goes back up over such a part first.
-    cell = _episode(SLOW_LOW, 60007)
-    assert cell.controller.transports_raised > 0, "no transport sees a new part any more: this test needs another seed"
-    assert cell.kpi.collisions == 0, dict(cell.kpi.collision_kinds)
-    assert cell.kpi.placed_ok == 12
-
-
 def test_a_descent_under_a_near_stop_stays_over_the_part() -> None:
     # A person 0.45 m away held the arm at 3 % speed through a whole descent onto a cube
     # (fast arm, strong grip). The servo limited each joint's pull on its own, which bent
@@ -158,12 +146,24 @@ def test_a_descent_under_a_near_stop_stays_over_the_part() -> None:
     assert cell.kpi.placed_ok == 12
 
 
-def test_a_fast_transport_raised_over_a_new_part_keeps_its_move() -> None:
-    # The first version of the transport's rise (above) turned a full-speed transport into
-    # a straight rise at once; planned from 0.6 m/s, the joint move overshot and swept the
-    # gripper down onto the table (certification seed 20 019). A fast transport now only
-    # raises its end point.
-    cell = _episode(MEDIUM_WEAK, 20019)
+@pytest.mark.parametrize(
+    ("action", "seed"),
+    [
+        # Only the held part was tracked at the lift, so the transport flew 54 mm high. A
+        # person stood within 0.78 m for 3.5 s and the arm crawled while the belt ran on;
+        # a part arrived under it, and when the person left the arm went on at full speed
+        # and its finger pressed the part into the belt with 41 N (test seed 60 007 of the
+        # comparison, since retired). A slow transport now rises straight up over it first.
+        pytest.param(SLOW_LOW, 60007, id="slow-transport-seed-60007"),
+        # The first version of that rise turned a full-speed transport into a straight
+        # rise at once; planned from 0.6 m/s, the joint move overshot and swept the
+        # gripper down onto the table (certification seed 20 019). A fast transport now
+        # only raises its end point.
+        pytest.param(MEDIUM_WEAK, 20019, id="fast-transport-seed-20019"),
+    ],
+)
+def test_a_transport_rises_over_a_part_that_comes_into_view_under_it(action: tuple[float, ...], seed: int) -> None:
+    cell = _episode(action, seed)
     assert cell.controller.transports_raised > 0, "no transport sees a new part any more: this test needs another seed"
     assert cell.kpi.collisions == 0, dict(cell.kpi.collision_kinds)
     assert cell.kpi.placed_ok == 12
