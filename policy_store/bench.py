@@ -23,6 +23,7 @@ from numpy.typing import NDArray
 
 from policy_store.archive import LoadedArchive
 from policy_store.loader import load_archive, reference_observation
+from policy_store.machine import cpu_model, cpu_simd
 from policy_store.manifest import Layouts, read_manifest
 from policy_store.selection import Mode
 from policy_store.session import LoadedEntry, create_session, session_settings
@@ -63,17 +64,6 @@ def rss_bytes() -> int:
             return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
     except (OSError, ValueError, IndexError):
         return 0
-
-
-def cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def bench_select(store: PolicyStore, mode: Mode, calls: int, seed: int = 0) -> dict[str, float]:
@@ -216,6 +206,7 @@ def run_bench(
     return {
         "machine": {
             "cpu": cpu_model(),
+            "simd": cpu_simd(),
             "logical_cpus": os.cpu_count(),
             "affinity": sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
             "python": platform.python_version(),

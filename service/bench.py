@@ -40,6 +40,7 @@ import httpx
 import numpy as np
 from numpy.typing import NDArray
 
+from policy_store.machine import cpu_model, cpu_simd
 from sim_client.layout import OBJECTIVES
 
 #: What the reference article claims, without a measurement behind it.
@@ -85,15 +86,10 @@ def free_port() -> int:
 def machine() -> dict[str, Any]:
     import onnxruntime as ort
 
-    cpu = "unknown"
-    with contextlib.suppress(OSError):
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
     return {
         "platform": platform.platform(),
-        "cpu": cpu,
+        "cpu": cpu_model(),
+        "simd": cpu_simd(),
         "cores": os.cpu_count(),
         "python": platform.python_version(),
         "onnxruntime": ort.__version__,

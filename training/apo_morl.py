@@ -39,6 +39,7 @@ import torch
 from numpy.typing import NDArray
 from tqdm import tqdm
 
+from policy_store.machine import machine_info
 from sim_client import layout
 from sim_client.config import CellConfig
 from sim_client.env import SortingCellEnv
@@ -683,6 +684,8 @@ class ApoMorlTrainer:
                 "unused_ticks": tm["unused_ticks"],
             },
             "cell_config_hash": self.cell_config.config_hash(),
+            # RL runs differ between CPUs (float rounding, AVX-512 or not): say which one this was.
+            "machine": machine_info(),
         }
         if self.certification is not None:
             summary["archive_race"] = summary["archive"]

@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import json
 import logging
-import platform
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from policy_store.machine import machine_info
 from sim_client.config import CellConfig
 from training.algorithms import ALGORITHMS, TrainRequest
 from training.config import BUDGET_TICKS
@@ -108,7 +108,7 @@ def run_one(
             "scores": front.scores.tolist(),
             "collisions": front.collisions.tolist(),
         },
-        "machine": {"python": platform.python_version(), "machine": platform.machine(), "node": platform.node()},
+        "machine": machine_info(),
         "cell_config_hash": cell_config.config_hash(),
     }
     raw = Path(out_dir) / "raw" / f"{algorithm}_seed{seed}.json"

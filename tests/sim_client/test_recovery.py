@@ -107,8 +107,9 @@ def test_the_wrist_keeps_within_its_range_while_following_a_part(action: tuple[f
     worst = 0.0  # the largest wrist turn between set point and target while tracking a part
     while True:
         result = runner.tick(policy).result
-        if cell.controller.phase in ("descend", "grasp"):
-            worst = max(worst, abs(float(cell._last_cmd.q_target[5] - cell.interp.pos[5])))
+        cmd = cell._last_cmd
+        if cell.controller.phase in ("descend", "grasp") and cmd is not None:
+            worst = max(worst, abs(float(cmd.q_target[5] - cell.interp.pos[5])))
         if result.terminated or result.truncated:
             break
     assert worst < 0.5, f"the wrist's target was {worst:.2f} rad from its set point during a pick"
