@@ -41,20 +41,20 @@ def write_plots(results: list[dict[str, Any]], out_dir: Path) -> None:
 
     fig, ax = plt.subplots(figsize=(9, 4.5))
     for algo, runs in groups.items():
-        for j, r in enumerate(runs):
-            curve = r.get("hv_curve") or []
-            if curve:
-                ax.plot(
-                    [c["ticks"] for c in curve],
-                    [c["hv"] for c in curve],
-                    color=colors[algo],
-                    alpha=0.7,
-                    label=algo if j == 0 else None,
-                )
+        curves = [c for r in runs if (c := r.get("hv_curve"))]
+        for j, curve in enumerate(curves):
+            ax.plot(
+                [c["ticks"] for c in curve],
+                [c["hv"] for c in curve],
+                color=colors[algo],
+                alpha=0.7,
+                label=algo if j == 0 else None,
+            )
     ax.set_xlabel("environment ticks (20 Hz)")
     ax.set_ylabel("training-time hypervolume")
     ax.set_title("Convergence (each algorithm's own training-time estimate)")
-    ax.legend(fontsize=8)
+    if ax.get_legend_handles_labels()[0]:  # a constant controller has no curve
+        ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(out_dir / "convergence.png", dpi=120)
     plt.close(fig)
