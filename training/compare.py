@@ -113,6 +113,17 @@ def run_all(
     bar.close()
 
 
+def run_machines(results: Sequence[dict[str, Any]]) -> list[str]:
+    """The distinct CPUs the runs trained on, with how many runs each (raw files before
+    09fa809 name no CPU): RL results follow the machine's float rounding."""
+    counts: dict[str, int] = {}
+    for r in results:
+        m = r.get("machine") or {}
+        name = f"{m['cpu']} ({m.get('simd', '?')})" if "cpu" in m else "CPU not recorded"
+        counts[name] = counts.get(name, 0) + 1
+    return [f"{name}: {n} runs" for name, n in sorted(counts.items())]
+
+
 def load_results(out_dir: Path) -> list[dict[str, Any]]:
     return [json.loads(p.read_text()) for p in sorted((out_dir / "raw").glob("*.json"))]
 
@@ -352,9 +363,10 @@ def write_tables(summary: dict[str, Any], out_dir: Path, header: dict[str, Any])
         f"# Comparison: budget `{header['budget']}`, {header['n_seeds']} seeds",
         "",
         f"Command: `{header['command']}`  ",
-        f"Machine: {header['machine']}  ",
+        f"Tables built on: {header['machine']}  ",
+        f"Runs trained on: {'; '.join(header.get('run_machines') or ['not recorded'])}  ",
         f"Generated: {header['generated']}  ",
-        f"Wall time: {header['wall_s'] / 60:.1f} min",
+        f"Wall time of this command: {header['wall_s'] / 60:.1f} min",
         *_bars_section(summary),
         "",
         "## Hypervolume (normalised objective space, origin reference; higher is better)",
@@ -524,6 +536,7 @@ def compare(
         "generated": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
         "wall_s": time.perf_counter() - t0,
         "overrides": dict(overrides or {}),
+        "run_machines": run_machines(results),
     }
     summary["header"] = header
     summary["bars"] = [b.to_dict() for b in judge(summary)]

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from training.compare import next_task
+from training.compare import next_task, run_machines
 
 
 def test_dependent_waits_for_its_own_seed_only() -> None:
@@ -27,3 +27,9 @@ def test_queue_order_is_kept_otherwise() -> None:
     queue = [("apo-morl", 0), ("scripted", 0), ("apo-morl", 1)]
     assert next_task(queue, set(queue)) == ("apo-morl", 0)
     assert next_task([], set()) is None
+
+
+def test_the_tables_name_each_cpu_the_runs_trained_on() -> None:
+    epyc = {"cpu": "AMD EPYC", "simd": "avx2"}
+    runs = [{"machine": epyc}, {"machine": epyc}, {"machine": {"cpu": "Xeon", "simd": "avx512f"}}, {"machine": {}}]
+    assert run_machines(runs) == ["AMD EPYC (avx2): 2 runs", "CPU not recorded: 1 runs", "Xeon (avx512f): 1 runs"]
