@@ -251,6 +251,7 @@ def summarise(results: list[dict[str, Any]], reference: str = REFERENCE) -> dict
             "ticks_used_mean": float(np.mean([r["ticks_used"] for r in runs])),
             # APO-MORL: the share of preference points served by snapshot 0, the untrained prior.
             "served_by_prior": float(np.mean([_prior_share(r) for r in runs])),
+            "served_by_learned": float(np.mean([_learned_share(r) for r in runs])),
             "train_wall_s_mean": float(np.mean([r["train_wall_s"] for r in runs])),
             "episodes_to_90_mean": float(np.mean(conv90)) if conv90 else None,
             "ticks_to_95_mean": float(np.mean([c["ticks"] for c in conv95])) if conv95 else None,
@@ -319,6 +320,12 @@ def summarise(results: list[dict[str, Any]], reference: str = REFERENCE) -> dict
 def _prior_share(run: dict[str, Any]) -> float:
     labels = run["front"].get("labels", [])
     return float(np.mean([str(lab).endswith("-s0") for lab in labels])) if labels else 0.0
+
+
+def _learned_share(run: dict[str, Any]) -> float:
+    """Share of preference points served by a learned actor (an `rl-eN` snapshot), not a set point."""
+    labels = run["front"].get("labels", [])
+    return float(np.mean(["-rl-e" in str(lab) for lab in labels])) if labels else 0.0
 
 
 def _preference_coverage(by_algo: dict[str, list[dict[str, Any]]], rows: dict[str, dict[str, Any]]) -> None:
@@ -400,8 +407,9 @@ def write_tables(summary: dict[str, Any], out_dir: Path, header: dict[str, Any])
         f"(moocore exact, pymoo, Monte Carlo) disagree by at most "
         f"{100 * max(r['hv_max_rel_disagreement'] for r in rows.values()):.3f} % over all runs.",
         *[
-            f"{a} serves {100 * rows[a]['served_by_prior']:.0f} % of the preference points with snapshot 0, "
-            "the untrained actor (the scripted prior); the rest with learned snapshots."
+            f"{a} serves {100 * rows[a]['served_by_learned']:.0f} % of the preference points with a learned "
+            f"actor, {100 * rows[a]['served_by_prior']:.0f} % with snapshot 0 (the untrained actor, the "
+            "scripted prior) and the rest with constant set points from the first stage."
             for a in order
             if a.startswith("apo-morl")
         ],
