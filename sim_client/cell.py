@@ -50,6 +50,8 @@ SEPARATION_GEOMS: Final = (
 )
 OBJECT_CONTYPE: Final = 1
 OBJECT_CONAFFINITY: Final = 1 | 2 | 4 | 8 | 32
+#: Cosine of the tilt (10 degrees) up to which a part counts as upright.
+UPRIGHT: Final = math.cos(math.radians(10.0))
 #: Quiet time after which a collision monitor firing again counts as a new event, s.
 COLLISION_GAP: Final = 0.25
 #: A move's planned path is checked against its floor only while the TCP is this
@@ -583,14 +585,21 @@ class Cell:
         for p in self.parts:
             if p.state in ("queued", "placed", "misrouted", "dropped", "missed"):
                 continue
-            pos, yaw, _ = self.part_pose(p.index)
+            pos, yaw, rot = self.part_pose(p.index)
             h = p.spec.dims[2] / 2
             if p.state == "belt":
+                # Lifted means higher than the part would stand in its present pose. The
+                # nominal height called a prism tipping onto its side beside the open jaws
+                # "held"; the camera stopped tracking it, and the arm closed on its stale
+                # footprint 53 times (seed 61 004). A part within UPRIGHT of upright keeps
+                # the nominal height: a lifted part tilts a degree or two in the jaws, and
+                # the tilted box's half height would call it held a tick later.
+                rest = h if rot[2, 2] > UPRIGHT else 0.5 * float(np.abs(rot[2]) @ np.asarray(p.spec.dims))
                 if pos[1] > specs.BELT_Y_END + 0.03 or pos[2] < -0.05:
                     p.state = "missed"
                     k.missed += 1
                     self._park_part(p.index)
-                elif np.linalg.norm(pos - tcp) < 0.04 and pos[2] > h + 0.008:
+                elif np.linalg.norm(pos - tcp) < 0.04 and pos[2] > rest + 0.008:
                     p.state = "held"
             elif p.state == "held":
                 if np.linalg.norm(pos - tcp) > 0.05:

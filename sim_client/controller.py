@@ -73,6 +73,12 @@ CROWDED: Final = 0.095
 ALIGN_TOL: Final = 0.0025
 #: Longest a grasp may take before it counts as failed, s (a good one takes 0.2-0.3 s).
 GRASP_TIMEOUT: Final = 1.0
+#: Closes on nothing in one job before it is given up from above, and picks of one part
+#: given up before the part is let run off the belt (counted missed). Without them the
+#: arm retried one grasp 53 times in 50 s, the belt held, and dipped the finger tips
+#: into the belt five times (a constant SPEA2 set point, test seed 61 004).
+MAX_EMPTY_CLOSES: Final = 3
+MAX_PICK_TRIES: Final = 3
 #: Height kept above the grasp height while the jaws are not over the part, m.
 UNALIGNED_LIFT: Final = 0.006
 #: A descent gives up, rises to the hover height and re-plans the pick when the part
@@ -200,6 +206,7 @@ class _Job:
     z_progress: float = 0.0  # s along the descent profile
     z_from: float = 0.0
     z_dur: float = 0.0
+    empty_closes: int = 0  # the jaws closed on nothing and the descent was retried
     settings: Settings | None = None  # the per-part set points, chosen when the job starts
 
 
@@ -282,6 +289,7 @@ class PickPlaceController:
         self._scale = 1.0
         self.lifts_raised = 0  # lifts re-targeted higher for a part that came into view
         self.transports_raised = 0  # transports sent back up over a part that came into view
+        self.failed_picks: dict[int, int] = {}  # part -> picks given up after a failed grasp
 
     # --- kinematic helpers -------------------------------------------------------
     def _ik(self, pos: Vec, yaw: float, q_ref: Vec) -> Vec:
@@ -369,7 +377,7 @@ class PickPlaceController:
         best: int | None = None
         best_y = -math.inf
         for i, tr in s.tracks.items():
-            if tr.n < MIN_TRACK_SAMPLES:
+            if tr.n < MIN_TRACK_SAMPLES or self._let_go(i):
                 continue
             _, y = tr.position(s.belt_travel)
             # Where it will be when gripped: about 1.2 s of travel, or, while the line
@@ -384,6 +392,10 @@ class PickPlaceController:
             if y > best_y:
                 best, best_y = i, y
         return best
+
+    def _let_go(self, part: int) -> bool:
+        """Whether this part failed MAX_PICK_TRIES picks: it is left to run off the belt."""
+        return self.failed_picks.get(part, 0) >= MAX_PICK_TRIES
 
     @staticmethod
     def _crowded(i: int, tr: Track, s: Sensed) -> bool:
@@ -491,9 +503,9 @@ class PickPlaceController:
         stop_dist = s.belt_speed * s.belt_speed / (2 * BELT_DECEL) + HOLD_MARGIN
         taking = self.job.part if self.job is not None and self.phase in ("grasp", "lift") else None
         for i, tr in s.tracks.items():
-            if i == taking or tr.n < MIN_TRACK_SAMPLES or self._crowded(i, tr, s):
-                # A crowded part is never picked (see _choose): holding the belt for it
-                # would hold it for good. It runs off and counts as missed.
+            if i == taking or tr.n < MIN_TRACK_SAMPLES or self._crowded(i, tr, s) or self._let_go(i):
+                # A crowded or let-go part is never picked (see _choose): holding the belt
+                # for it would hold it for good. It runs off and counts as missed.
                 continue
             y = tr.position(s.belt_travel)[1]
             if y <= Y_PICK_MAX and y + stop_dist > Y_PICK_MAX:
@@ -749,9 +761,12 @@ class PickPlaceController:
         if self.ticks_in_phase * self.ctrl_dt > GRASP_TIMEOUT:
             # The jaws stalled on the part's edges (it turned under them): give up this
             # attempt; the part stays on the belt and is taken afresh, yaw and all.
-            ev.grasp_failed = job.part
-            return self._rise_and_abort(s, cfg)
+            return self._give_up_grasp(s, cfg, ev)
         if s.jaw_opening < max(width - 0.008, 0.004):
+            job.empty_closes += 1
+            if job.empty_closes >= MAX_EMPTY_CLOSES:
+                # What the camera reports is not what is there: take the part afresh.
+                return self._give_up_grasp(s, cfg, ev)
             ev.grasp_failed = job.part
             self.jaw_target = min(specs.JAW_STROKE, width + JAW_MARGIN)
             self.phase = "descend"
@@ -767,6 +782,14 @@ class PickPlaceController:
                 job.lift_target = s.tcp_pos + np.array([0.0, 0.5 * s.belt_speed * 0.4, 0.0])
                 job.lift_target[2] = self._transport_z(s, cfg)
         return None
+
+    def _give_up_grasp(self, s: Sensed, cfg: Settings, ev: Events) -> Command:
+        """A failed grasp ends the job: open, rise clear, and count it against the part."""
+        job = self.job
+        assert job is not None
+        ev.grasp_failed = job.part
+        self.failed_picks[job.part] = self.failed_picks.get(job.part, 0) + 1
+        return self._rise_and_abort(s, cfg)
 
     @staticmethod
     def _tcp_speed(s: Sensed) -> float:

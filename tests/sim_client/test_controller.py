@@ -11,6 +11,8 @@ from sim_client import kinematics as kin
 from sim_client.controller import (
     GRASP_TIMEOUT,
     JOINT_WINDOW,
+    MAX_EMPTY_CLOSES,
+    MAX_PICK_TRIES,
     OPEN_WIDTH,
     Y_PICK_MAX,
     Events,
@@ -100,6 +102,44 @@ def test_a_stalled_grasp_opens_rises_clear_of_the_part_then_gives_up() -> None:
     high.tcp_pos = np.array([0.56, -0.3, hover])
     cmd, _ = ctl.tick(high, _settings(), interp, stop=False)
     assert ctl.job is None and ctl.phase == "idle" and cmd.jaw_target == OPEN_WIDTH
+
+
+def _close_on_nothing(ctl: PickPlaceController, tracks: dict[int, Track], interp: JointInterpolator) -> Events:
+    """One grasp whose jaws shut to 2 mm: the part is not where the camera said."""
+    ctl.phase = "grasp"
+    sensed = _sensed(ctl, tracks)
+    sensed.jaw_opening = 0.002
+    _, ev = ctl.tick(sensed, _settings(), interp, stop=False)
+    return ev
+
+
+def test_jaws_that_keep_closing_on_nothing_give_the_part_up_and_do_not_hold_the_belt_for_it() -> None:
+    # A prism knocked onto its side was still tracked upright: the jaws closed on its
+    # stale footprint 53 times in 50 s, the belt held, and the finger tips dipped into
+    # the belt five times (test seed 61 004). Now a job ends after MAX_EMPTY_CLOSES
+    # empty closes, and a part after MAX_PICK_TRIES such jobs runs off the belt.
+    ctl = _grasping()
+    tracks = {3: _track(0.56, Y_PICK_MAX - 0.01)}  # at the end of the window: the belt holds for it
+    interp = JointInterpolator()
+    interp.reset(ctl.q_ready)
+    for attempt in range(MAX_EMPTY_CLOSES - 1):
+        ev = _close_on_nothing(ctl, tracks, interp)
+        assert ev.grasp_failed == 3 and ctl.phase == "descend", f"attempt {attempt}"
+        assert ctl.job is not None and not ctl.job.retreat, "gave up before the last retry"
+    ev = _close_on_nothing(ctl, tracks, interp)
+    assert ev.grasp_failed == 3
+    assert ctl.job is not None and ctl.job.retreat and ctl.jaw_target == OPEN_WIDTH
+    assert ctl.failed_picks == {3: 1}
+    for tries in range(2, MAX_PICK_TRIES + 1):
+        ctl.job = _Job(3, 0.0, CUBE.copy(), 0.0, settings=_settings())
+        for _ in range(MAX_EMPTY_CLOSES):
+            _close_on_nothing(ctl, tracks, interp)
+        assert ctl.failed_picks == {3: tries}
+    ctl.job, ctl.phase = None, "idle"
+    assert ctl._choose(_sensed(ctl, tracks)) is None, "a part that failed every pick is chosen again"
+    assert not ctl._belt_hold(_sensed(ctl, tracks)), "the belt is held for a part that is never picked"
+    fresh = {**tracks, 4: _track(0.56, 0.0)}
+    assert ctl._choose(_sensed(ctl, fresh)) == 4, "the next part is not taken"
 
 
 def test_a_part_that_runs_out_of_the_window_under_the_fingers_is_left_from_above() -> None:

@@ -1,12 +1,14 @@
-"""Collisions traced from the default archive's certification and assessment, each fixed in the controller.
+"""Collisions traced from the default archive's certification and assessment, each fixed in the cell.
 
 Set points 7 and 8 of the default run collided on held-out seeds and were removed from
 the archive (training/certify.py); set points 2 and 13 collided on the assessment's
-fresh seeds; a set point of the interim comparison collided on test seed 60 007, and one
-of a sweep's set points on seed 93 004. Traced with `apo-morl sim sweep`-style episodes,
-each collision had a cause in the controller, not in the set point; these episodes replay
-them (docs/sim.md, "Recovering from a failed pick", "Passing over parts", "The wrist's
-range", "A part that comes into view during a transport", "The servo's direction").
+fresh seeds; a set point of the interim comparison collided on test seed 60 007, one
+of a sweep's set points on seed 93 004, and a SPEA2 set point of the comparison on test
+seed 61 004. Traced with `apo-morl sim sweep`-style episodes, each collision had a cause
+in the controller (or, for 61 004, in the cell's part accounting), not in the set point;
+these episodes replay them (docs/sim.md, "Recovering from a failed pick", "Passing over
+parts", "The wrist's range", "A part that comes into view during a transport", "The
+servo's direction", "A part on its side").
 """
 
 from __future__ import annotations
@@ -33,6 +35,8 @@ SLOW_PRECISE = (-0.9990000128746033, -0.6037798523902893, -0.18455281853675842, 
 SLOW_LOW = (-0.958, -0.600, 0.694, -1.0, -0.674)
 #: Set point 3 of the default run of 2026-12-25 at cecf304 (medium speed, weakest grip, belt slow).
 MEDIUM_WEAK = (0.16878405213356018, -1.0, -0.5607458353042603, -1.0, -1.0)
+#: Set point 8 of SPEA2's training seed 0 in the comparison (slowest arm, belt at 0.38 m/s).
+SLOW_FAST_BELT = (-0.93195696, -0.81948045, 0.41540604, 0.31636253, 0.09474703)
 #: Point 34 of `apo-morl sim sweep --points 40 --seeds 6 --seed 93000` (fast arm, strong grip).
 FAST_STRONG = (0.9855743646621704, -0.6715487241744995, -0.5087021589279175, 0.4766080379486084, -0.4593378007411957)
 
@@ -168,3 +172,28 @@ def test_a_transport_rises_over_a_part_that_comes_into_view_under_it(action: tup
     assert cell.controller.transports_raised > 0, "no transport sees a new part any more: this test needs another seed"
     assert cell.kpi.collisions == 0, dict(cell.kpi.collision_kinds)
     assert cell.kpi.placed_ok == 12
+
+
+def test_a_part_knocked_onto_its_side_beside_the_jaws_is_seen_as_it_lies() -> None:
+    # A 60 x 50 x 30 mm prism fell onto its side, 50 mm tall, beside the open jaws. The
+    # cell called a part "held" when its centre was 8 mm above its nominal half height
+    # near the TCP, so it called this one held: the camera stopped tracking it, and the
+    # arm closed on its stale upright footprint 53 times in 50 s, with the finger tips in
+    # the belt five times (test seed 61 004 of the comparison). "Held" now compares with
+    # the half height of the pose the part is in.
+    cell = Cell(CellConfig())
+    runner = DeployedPolicy(cell)
+    policy = _Constant(np.array(SLOW_FAST_BELT, dtype=np.float32))
+    runner.reset(61004)
+    on_side = 0  # ticks a part lay on its side on the belt, tracked
+    while True:
+        result = runner.tick(policy).result
+        for p in cell.parts:
+            if p.state == "belt" and abs(cell.part_pose(p.index)[2][2, 2]) < 0.5 and p.index in cell.tracks:
+                on_side += 1
+        if result.terminated or result.truncated:
+            break
+    assert on_side > 0, "no part lies on its side any more: this test needs another seed"
+    assert cell.kpi.collisions == 0, dict(cell.kpi.collision_kinds)
+    assert cell.kpi.grasp_failures == 0
+    assert cell.kpi.placed_ok >= 10
