@@ -51,6 +51,7 @@ from training.episode_store import EpisodeStore
 from training.evaluate import archive_grid, hypervolume, validation_preferences
 from training.nets import Actor
 from training.preferences import AdaptivePreferences, project_to_simplex_with_floor, sample_episode_weights
+from training.provenance import code_commit
 from training.racing import Candidate, Episode, RacingArchive, voronoi_cells
 from training.replay import PrioritizedReplay
 from training.seeds import CERTIFICATION_SEEDS, REFERENCE_SEEDS, SELECTION_SEEDS, train_seed
@@ -686,6 +687,7 @@ class ApoMorlTrainer:
             "cell_config_hash": self.cell_config.config_hash(),
             # RL runs differ between CPUs (float rounding, AVX-512 or not): say which one this was.
             "machine": machine_info(),
+            "code_commit": code_commit(),
         }
         if self.certification is not None:
             summary["archive_race"] = summary["archive"]

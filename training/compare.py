@@ -124,6 +124,16 @@ def run_machines(results: Sequence[dict[str, Any]]) -> list[str]:
     return [f"{name}: {n} runs" for name, n in sorted(counts.items())]
 
 
+def run_commits(results: Sequence[dict[str, Any]]) -> list[str]:
+    """The distinct commits the runs' code came from, with how many runs each (raw files
+    before the record name none): a fix to the cell changes results but not its config hash."""
+    counts: dict[str, int] = {}
+    for r in results:
+        name = r.get("code_commit") or "commit not recorded"
+        counts[name] = counts.get(name, 0) + 1
+    return [f"{name}: {n} runs" for name, n in sorted(counts.items())]
+
+
 def load_results(out_dir: Path) -> list[dict[str, Any]]:
     return [json.loads(p.read_text()) for p in sorted((out_dir / "raw").glob("*.json"))]
 
@@ -372,6 +382,7 @@ def write_tables(summary: dict[str, Any], out_dir: Path, header: dict[str, Any])
         f"Command: `{header['command']}`  ",
         f"Tables built on: {header['machine']}  ",
         f"Runs trained on: {'; '.join(header.get('run_machines') or ['not recorded'])}  ",
+        f"Code of the runs: {'; '.join(header.get('run_commits') or ['not recorded'])}  ",
         f"Generated: {header['generated']}  ",
         f"Wall time of this command: {header['wall_s'] / 60:.1f} min",
         *_bars_section(summary),
@@ -545,6 +556,7 @@ def compare(
         "wall_s": time.perf_counter() - t0,
         "overrides": dict(overrides or {}),
         "run_machines": run_machines(results),
+        "run_commits": run_commits(results),
     }
     summary["header"] = header
     summary["bars"] = [b.to_dict() for b in judge(summary)]

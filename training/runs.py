@@ -15,6 +15,7 @@ from sim_client.config import CellConfig
 from training.algorithms import ALGORITHMS, TrainRequest
 from training.config import BUDGET_TICKS
 from training.evaluate import EvalProtocol, evaluate_front, front_metrics, point_metrics
+from training.provenance import code_commit
 
 log = logging.getLogger(__name__)
 
@@ -109,6 +110,7 @@ def run_one(
             "collisions": front.collisions.tolist(),
         },
         "machine": machine_info(),
+        "code_commit": code_commit(),
         "cell_config_hash": cell_config.config_hash(),
     }
     raw = Path(out_dir) / "raw" / f"{algorithm}_seed{seed}.json"

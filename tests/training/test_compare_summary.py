@@ -15,3 +15,10 @@ def test_learned_actors_are_told_apart_from_set_points_and_the_prior() -> None:
 
 def test_a_run_without_labels_serves_nothing_learned() -> None:
     assert _learned_share({"front": {}}) == 0.0
+
+
+def test_the_tables_name_the_commits_the_runs_came_from() -> None:
+    from training.compare import run_commits
+
+    runs = [{"code_commit": "09fa809aaaaa"}, {"code_commit": "09fa809aaaaa"}, {}]
+    assert run_commits(runs) == ["09fa809aaaaa: 2 runs", "commit not recorded: 1 runs"]
