@@ -36,7 +36,7 @@ lint: $(VENV)/.full
 	$(BIN)/ruff format --check .
 
 typecheck: $(VENV)/.full
-	$(BIN)/mypy
+	$(BIN)/mypy && $(BIN)/mypy tests
 
 # Two workers (the 2-core edge box this is planned for; PYTEST_WORKERS=0 runs in one process).
 # A test file stays on one worker: module fixtures (a running service) start once.

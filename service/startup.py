@@ -74,7 +74,7 @@ def load_settings(overrides: Mapping[str, Any], env_file: Path | None = None) ->
             f"env file {env_file} not found", f"copy {ENV_EXAMPLE} there and fill it in", code=EXIT_CONFIG
         )
     try:
-        return Settings(_env_file=env_file, **overrides)  # type: ignore[call-arg]
+        return Settings(_env_file=env_file, **overrides)
     except SettingsError as exc:
         # pydantic-settings: 'error parsing value for field "opcua_users" from source "EnvSettingsSource"'
         m = re.search(r'field "(\w+)"', str(exc))

@@ -130,7 +130,7 @@ def test_installed_versions_are_the_pins(engine: ce.Engine, image: str) -> None:
     rc, out = ce.run_once(engine, ["python", "-c", probe])
     assert rc == 0, out
     raw = json.loads(next(line for line in out.splitlines() if line.startswith("{")))
-    installed = {canonicalize_name(k): v for k, v in raw.items()}
+    installed: dict[str, str] = {canonicalize_name(k): v for k, v in raw.items()}
     installed.pop("apo-morl")
     pins = read()
     assert {n: v for n, v in installed.items() if pins.get(n) != v} == {}, "installed but not at the pinned version"

@@ -48,6 +48,7 @@ def _assert_still_serving(store: PolicyStore, before: LoadedArchive) -> None:
 
 def _refused(store: PolicyStore, path: Path, error: type[ArchiveError], match: str) -> ArchiveError:
     before = store.active
+    assert isinstance(before, LoadedArchive)  # a store with sessions serves archives that can act
     with pytest.raises(error, match=match) as exc:
         store.load(path)
     _assert_still_serving(store, before)

@@ -159,4 +159,4 @@ def test_sha256_normalised_to_lower_case(make_archive: ArchiveFactory) -> None:
 def test_entry_model_is_frozen(make_archive: ArchiveFactory) -> None:
     e: Entry = read_manifest(make_archive()).entries[0]
     with pytest.raises(ValueError, match="frozen"):
-        e.id = "other"
+        e.id = "other"  # type: ignore[misc]  # on purpose: the model is frozen, the assignment must raise

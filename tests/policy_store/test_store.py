@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 
 from policy_store import (
+    ArchiveIndex,
     ChecksumMismatchError,
     Layouts,
-    LoadedArchive,
     Mode,
     NoActiveArchiveError,
     NothingToRollBackError,
@@ -62,9 +62,15 @@ def test_hot_swap_never_shows_a_half_loaded_archive(layouts: Layouts, make_archi
     rng = np.random.default_rng(0)
     requests = list(rng.dirichlet(np.ones(6), 256))
 
-    reference: dict[LoadedArchive, Selector] = {}  # archive object -> its own selector
+    reference: dict[ArchiveIndex, Selector] = {}  # archive object (hashed by identity) -> its own selector
 
     def reader(k: int) -> None:
+        try:
+            read(k)
+        except Exception as exc:  # a reader that dies must fail the test, not only warn
+            errors.append(f"reader {k} raised {exc!r}")
+
+    def read(k: int) -> None:
         i = 0
         while not stop.is_set():
             w = requests[(i + k) % 256]
@@ -94,6 +100,7 @@ def test_hot_swap_never_shows_a_half_loaded_archive(layouts: Layouts, make_archi
         for t in threads:
             t.join(timeout=30)
     assert not errors, errors[:5]
+    assert not any(t.is_alive() for t in threads), "a reader is still running"
     assert counts["selects"] > 100 and 0 < counts["b"] < counts["selects"]  # both archives were served
     assert store.version == 25
 

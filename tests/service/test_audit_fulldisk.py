@@ -99,10 +99,10 @@ def test_on_a_full_data_disk_changes_are_refused_and_an_estop_still_stops(full_d
         last = c.get("/api/v1/audit", params={"limit": 2}).json()["records"]
     assert [r["action"] for r in last] == ["start", "reset"]
     svc.stop()
-    r = subprocess.run(
+    verify = subprocess.run(
         [sys.executable, "-m", "apo_morl", "audit", "verify", "--data-dir", str(svc.data_dir)],
         capture_output=True,
         text=True,
         check=False,
     )
-    assert r.returncode == 0 and r.stdout.startswith("OK: "), r.stdout + r.stderr
+    assert verify.returncode == 0 and verify.stdout.startswith("OK: "), verify.stdout + verify.stderr

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from policy_store.index import coerce_layouts
 from service.channel import Reader, Writer, pipe
 from service.core import ControlCore, CoreConfig, Quit, Report, Select
 from sim_client.config import CellConfig
@@ -27,7 +28,7 @@ def _core(archive: Path, warm_lead: float, period: float = 0.05) -> ControlCore:
             period=period,
             seed=4242,
             cell=CellConfig(),
-            layouts=layouts_dict(),
+            layouts=coerce_layouts(layouts_dict()),  # as the service passes them: PolicyStore.expected_layouts
             config_hash=CellConfig().config_hash(),
             archive=str(archive),
             entry="p000",

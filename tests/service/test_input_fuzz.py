@@ -14,6 +14,7 @@ import json
 import math
 import os
 import tarfile
+from typing import Literal
 
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -133,6 +134,7 @@ def test_fuzz_post_context(service: Service, body: object) -> None:
 member_names = st.sampled_from(
     ["manifest.json", "a/manifest.json", "../x", "/abs", "a/../../b", "ok.onnx", ""]
 ) | st.text(max_size=20)
+TAR_MODES: tuple[Literal["w", "w:gz"], ...] = ("w", "w:gz")
 member_types = st.sampled_from(
     [tarfile.REGTYPE, tarfile.DIRTYPE, tarfile.SYMTYPE, tarfile.LNKTYPE, tarfile.FIFOTYPE, tarfile.CHRTYPE]
 )
@@ -141,7 +143,8 @@ member_types = st.sampled_from(
 @st.composite
 def small_tars(draw: st.DrawFn) -> bytes:
     buf = io.BytesIO()
-    with tarfile.open(fileobj=buf, mode=draw(st.sampled_from(["w", "w:gz"]))) as tf:
+    mode: Literal["w", "w:gz"] = draw(st.sampled_from(TAR_MODES))
+    with tarfile.open(fileobj=buf, mode=mode) as tf:
         for _ in range(draw(st.integers(0, 5))):
             ti = tarfile.TarInfo(draw(member_names).replace("\x00", "") or "x")
             ti.type = draw(member_types)

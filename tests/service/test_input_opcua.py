@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import pytest
 from asyncua import ua
@@ -15,7 +16,11 @@ PRIORITY = ("Optimiser", "Priorities", "Throughput")
 
 
 @pytest.mark.parametrize("value", [2.0, 1e9, -0.1, math.nan, math.inf])
-async def test_a_priority_share_outside_0_1_is_refused(service: Service, client_cert, value: float) -> None:  # noqa: F811
+async def test_a_priority_share_outside_0_1_is_refused(
+    service: Service,
+    client_cert: tuple[Path, Path],  # noqa: F811
+    value: float,
+) -> None:
     before = rest_status(service)["requested_weights"]
     async with connect(service, client_cert, "operator") as c:
         throughput = await node(c, *PRIORITY)
@@ -26,7 +31,7 @@ async def test_a_priority_share_outside_0_1_is_refused(service: Service, client_
     assert rest_status(service)["requested_weights"] == before
 
 
-async def test_set_priorities_method_refuses_shares_above_1(service: Service, client_cert) -> None:  # noqa: F811
+async def test_set_priorities_method_refuses_shares_above_1(service: Service, client_cert: tuple[Path, Path]) -> None:  # noqa: F811
     before = rest_status(service)["requested_weights"]
     async with connect(service, client_cert, "operator") as c:
         pri = await node(c, "Optimiser", "Priorities")
@@ -44,7 +49,7 @@ async def test_set_priorities_method_refuses_shares_above_1(service: Service, cl
 )
 async def test_context_writes_outside_the_rest_range_are_refused(
     service: Service,
-    client_cert,  # noqa: F811
+    client_cert: tuple[Path, Path],  # noqa: F811
     name: str,
     value: float,
 ) -> None:
@@ -61,4 +66,4 @@ def test_every_kind_has_a_rest_status_and_a_bad_opcua_code() -> None:
     for kind in Kind:
         http, opcua = STATUS[kind]
         assert 400 <= http < 500
-        assert ua.StatusCode(opcua).is_bad(), kind
+        assert ua.StatusCode(ua.UInt32(opcua)).is_bad(), kind

@@ -47,7 +47,9 @@ class Zeros(io.RawIOBase):
         return k
 
 
-def tar_gz(*members: tuple[tarfile.TarInfo, io.IOBase | None], fmt: int = tarfile.PAX_FORMAT) -> bytes:
+def tar_gz(
+    *members: tuple[tarfile.TarInfo, io.RawIOBase | io.BufferedIOBase | None], fmt: int = tarfile.PAX_FORMAT
+) -> bytes:
     buf = io.BytesIO()
     with tarfile.open(fileobj=buf, mode="w:gz", format=fmt, compresslevel=1) as tf:
         for info, data in members:
@@ -61,7 +63,7 @@ def info(name: str, size: int = 0, kind: bytes = tarfile.REGTYPE, link: str = ""
     return ti
 
 
-def manifest() -> tuple[tarfile.TarInfo, io.IOBase]:
+def manifest() -> tuple[tarfile.TarInfo, io.BytesIO]:
     return info("archive/manifest.json", 2), io.BytesIO(b"{}")
 
 

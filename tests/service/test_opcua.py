@@ -8,9 +8,11 @@ import time
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from pathlib import Path
+from typing import Any
 
 import pytest
-from asyncua import Client, ua
+from asyncua import Client, Node, ua
+from asyncua.common.subscription import DataChangeNotif
 from asyncua.crypto import cert_gen
 from cryptography.x509.oid import ExtendedKeyUsageOID
 
@@ -53,7 +55,7 @@ async def connect(
         yield client
 
 
-async def node(client: Client, *path: str) -> ua.Node:
+async def node(client: Client, *path: str) -> Node:
     ns = await client.get_namespace_index(NS_URI)
     return await client.nodes.objects.get_child([f"{ns}:{p}" for p in path])
 
@@ -68,7 +70,9 @@ def entries(svc: Service) -> list[dict]:
         return c.get("/api/v1/policies").json()["entries"]
 
 
-async def test_anonymous_and_none_endpoint_refused_outside_dev(service: Service, client_cert) -> None:
+async def test_anonymous_and_none_endpoint_refused_outside_dev(
+    service: Service, client_cert: tuple[Path, Path]
+) -> None:
     with pytest.raises((ua.UaError, OSError, asyncio.TimeoutError, ConnectionError)):
         async with connect(service, None, None):
             pass
@@ -80,7 +84,9 @@ async def test_anonymous_and_none_endpoint_refused_outside_dev(service: Service,
             pass
 
 
-async def test_operator_sets_priorities_by_method_and_the_entry_switches(service: Service, client_cert) -> None:
+async def test_operator_sets_priorities_by_method_and_the_entry_switches(
+    service: Service, client_cert: tuple[Path, Path]
+) -> None:
     active = rest_status(service)["active"]["entry"]
     target = next(e for e in entries(service) if e["id"] != active)
     async with connect(service, client_cert, "operator") as c:
@@ -101,7 +107,7 @@ async def test_operator_sets_priorities_by_method_and_the_entry_switches(service
     assert rec["interface"] == "opcua" and rec["actor"] == "operator" and rec["role"] == "operator"
 
 
-async def test_variable_writes_checked_for_range_and_type(service: Service, client_cert) -> None:
+async def test_variable_writes_checked_for_range_and_type(service: Service, client_cert: tuple[Path, Path]) -> None:
     async with connect(service, client_cert, "operator") as c:
         throughput = await node(c, "Optimiser", "Priorities", "Throughput")
         await throughput.write_value(ua.DataValue(ua.Variant(1.0, ua.VariantType.Double)))  # a share: at most 1
@@ -135,7 +141,7 @@ async def test_variable_writes_checked_for_range_and_type(service: Service, clie
     assert rest_status(service)["requested_weights"] == before
 
 
-async def test_viewer_reads_but_may_not_write_or_call(service: Service, client_cert) -> None:
+async def test_viewer_reads_but_may_not_write_or_call(service: Service, client_cert: tuple[Path, Path]) -> None:
     rejected = service.metric("apo_rejected_inputs_total", 'interface="opcua"')
     before = rest_status(service)["requested_weights"]
     async with connect(service, client_cert, "viewer", mode="Sign") as c:
@@ -157,25 +163,27 @@ async def test_viewer_reads_but_may_not_write_or_call(service: Service, client_c
     assert service.metric("apo_rejected_inputs_total", 'interface="opcua"') >= rejected + 2
 
 
-async def test_subscription_receives_tick_updates_at_a_clamped_interval(service: Service, client_cert) -> None:
+async def test_subscription_receives_tick_updates_at_a_clamped_interval(
+    service: Service, client_cert: tuple[Path, Path]
+) -> None:
     seen: list[float] = []
 
     class Handler:
-        def datachange_notification(self, node, val, data) -> None:
+        def datachange_notification(self, node: Node, val: Any, data: DataChangeNotif) -> None:
             seen.append(float(val))
 
     async with connect(service, client_cert, "viewer") as c:
         sub = await c.create_subscription(10, Handler())  # asks for 10 ms
         assert sub.parameters.RequestedPublishingInterval >= 50.0
         ticks = await node(c, "Optimiser", "LoopStats", "Ticks")
-        await sub.subscribe_data_change(ticks, sampling_interval=0)
+        await sub.subscribe_data_change(ticks, sampling_interval=ua.Double(0))
         await asyncio.sleep(2.0)
         await sub.delete()
     assert len(seen) >= 10, seen
     assert all(b > a for a, b in itertools.pairwise(seen))
 
 
-async def test_emergency_stop_method_latches(service: Service, client_cert) -> None:
+async def test_emergency_stop_method_latches(service: Service, client_cert: tuple[Path, Path]) -> None:
     async with connect(service, client_cert, "operator") as c:
         opt = await node(c, "Optimiser")
         ns = await c.get_namespace_index(NS_URI)

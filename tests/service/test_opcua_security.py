@@ -69,7 +69,7 @@ async def connect(
     svc: Service, pair: tuple[Path, Path], role: str, mode: str = "SignAndEncrypt", password: str | None = None
 ) -> AsyncIterator[Client]:
     client = Client(svc.endpoint, timeout=10)
-    client.session_timeout = SESSION_TIMEOUT_S * 1000
+    client.session_timeout = round(SESSION_TIMEOUT_S * 1000)  # ms
     client.application_uri = CLIENT_URI
     await client.set_security_string(f"Basic256Sha256,{mode},{pair[0]},{pair[1]}")
     client.set_user(role)

@@ -9,6 +9,7 @@ over REST, so tests and demos can place the person.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -26,7 +27,7 @@ def _safety(svc: Service) -> dict:
         return c.get("/api/v1/status").json()["safety"]
 
 
-def _wait(svc: Service, pred, timeout: float = 5.0) -> dict:  # type: ignore[no-untyped-def]
+def _wait(svc: Service, pred: Callable[[dict], object], timeout: float = 5.0) -> dict:
     deadline = time.monotonic() + timeout
     while True:
         s = _safety(svc)
@@ -39,7 +40,10 @@ def _double(v: float) -> ua.DataValue:
     return ua.DataValue(ua.Variant(v, ua.VariantType.Double))
 
 
-async def test_safety_role_writes_the_separation_and_the_filter_stops_the_arm(service: Service, client_cert) -> None:  # noqa: F811
+async def test_safety_role_writes_the_separation_and_the_filter_stops_the_arm(
+    service: Service,
+    client_cert: tuple[Path, Path],  # noqa: F811
+) -> None:
     async with connect(service, client_cert, "safety") as c:
         sep = await node(c, *SEPARATION)
         await sep.write_value(_double(0.3))  # inside the restricted zone (0.5 m)
@@ -62,7 +66,10 @@ async def test_safety_role_writes_the_separation_and_the_filter_stops_the_arm(se
     assert ("clear", "restricted") in zones and ("restricted", "collaborative") in zones
 
 
-async def test_only_the_safety_role_writes_it_and_it_writes_nothing_else(service: Service, client_cert) -> None:  # noqa: F811
+async def test_only_the_safety_role_writes_it_and_it_writes_nothing_else(
+    service: Service,
+    client_cert: tuple[Path, Path],  # noqa: F811
+) -> None:
     for role in ("operator", "admin"):
         async with connect(service, client_cert, role) as c:
             with pytest.raises(ua.uaerrors.BadUserAccessDenied):

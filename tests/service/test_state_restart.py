@@ -22,7 +22,7 @@ OBJ = ("throughput", "cycle_time", "energy", "precision", "wear", "safety")
 W = [0.05, 0.1, 0.15, 0.2, 0.25, 0.25]
 
 
-def get(svc: Service, path: str, **params: object) -> dict:
+def get(svc: Service, path: str, **params: str | int) -> dict:
     with svc.client("viewer") as c:
         r = c.get(path, params=params)
         assert r.status_code == 200, r.text

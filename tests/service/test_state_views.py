@@ -51,7 +51,7 @@ def cert(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     return crt, key
 
 
-def get(svc: Service, path: str, **params: object) -> dict:
+def get(svc: Service, path: str, **params: str | int) -> dict:
     with svc.client("viewer") as c:
         r = c.get(path, params=params)
         assert r.status_code == 200, r.text
@@ -95,6 +95,13 @@ def double_array(values: list[float]) -> ua.DataValue:
     return ua.DataValue(ua.Variant([float(v) for v in values], ua.VariantType.Double))
 
 
+def version_in(detail: str) -> int:
+    """The record version a priorities audit row names ("... -> 7, ...")."""
+    m = re.search(r"-> (\d+),", detail)
+    assert m is not None, detail
+    return int(m.group(1))
+
+
 def double(value: float) -> ua.DataValue:
     return ua.DataValue(ua.Variant(float(value), ua.VariantType.Double))
 
@@ -113,7 +120,9 @@ def test_the_first_switch_is_audited_with_the_entry_that_was_running(service: Se
     assert first["old"] == running and first["new"] == target["id"], first
 
 
-async def test_a_rest_put_shows_on_the_opcua_priorities_and_weights_nodes(service: Service, cert) -> None:
+async def test_a_rest_put_shows_on_the_opcua_priorities_and_weights_nodes(
+    service: Service, cert: tuple[Path, Path]
+) -> None:
     w = [0.1, 0.3, 0.05, 0.25, 0.2, 0.1]
     async with connect(service, cert, "viewer") as c:
         answer = put(service, w)
@@ -126,7 +135,9 @@ async def test_a_rest_put_shows_on_the_opcua_priorities_and_weights_nodes(servic
     assert get(service, "/api/v1/status")["state_version"] >= answer["version"]
 
 
-async def test_an_opcua_weights_write_shows_in_rest_with_source_opcua(service: Service, cert) -> None:
+async def test_an_opcua_weights_write_shows_in_rest_with_source_opcua(
+    service: Service, cert: tuple[Path, Path]
+) -> None:
     before = priorities(service)["version"]
     w = [2.0, 1.0, 1.0, 0.5, 0.5, 1.0]  # any non-negative shares; stored normalised, like REST
     w = [x / 6.0 for x in w]
@@ -155,7 +166,7 @@ async def test_an_opcua_weights_write_shows_in_rest_with_source_opcua(service: S
     ],
 )
 async def test_a_bad_weights_write_is_refused_by_the_rest_validator_and_changes_nothing(
-    service: Service, cert, value: ua.Variant, error: type[Exception]
+    service: Service, cert: tuple[Path, Path], value: ua.Variant, error: type[Exception]
 ) -> None:
     before = priorities(service)
     refused = service.metric("apo_rejected_inputs_total", 'interface="opcua"')
@@ -166,7 +177,9 @@ async def test_a_bad_weights_write_is_refused_by_the_rest_validator_and_changes_
     assert service.metric("apo_rejected_inputs_total", 'interface="opcua"') == refused + 1
 
 
-async def test_a_single_node_write_sets_that_share_and_rescales_the_others(service: Service, cert) -> None:
+async def test_a_single_node_write_sets_that_share_and_rescales_the_others(
+    service: Service, cert: tuple[Path, Path]
+) -> None:
     w0 = np.array([0.1, 0.2, 0.3, 0.2, 0.1, 0.1])
     put(service, w0.tolist())
     async with connect(service, cert, "operator") as c:
@@ -188,7 +201,7 @@ def _rescaled(w: np.ndarray, i: int, v: float) -> np.ndarray:
     return out
 
 
-async def test_concurrent_single_node_writes_both_take_effect(service: Service, cert) -> None:
+async def test_concurrent_single_node_writes_both_take_effect(service: Service, cert: tuple[Path, Path]) -> None:
     """Two clients write different shares at once: the result is both writes in some order, never one lost."""
     w0 = np.array([0.1, 0.2, 0.3, 0.2, 0.1, 0.1])
     async with connect(service, cert, "operator") as a, connect(service, cert, "admin") as b:
@@ -203,7 +216,7 @@ async def test_concurrent_single_node_writes_both_take_effect(service: Service, 
             assert np.allclose(got, a_then_b) or np.allclose(got, b_then_a), got
 
 
-async def test_set_context_and_post_context_update_the_context_nodes(service: Service, cert) -> None:
+async def test_set_context_and_post_context_update_the_context_nodes(service: Service, cert: tuple[Path, Path]) -> None:
     async with connect(service, cert, "operator") as c:
         ns = await c.get_namespace_index(NS_URI)
         ctx_obj = await node(c, "Optimiser", "Context")
@@ -247,7 +260,7 @@ async def test_an_explicit_put_resets_the_context_smoothing(service: Service) ->
         r = c.post("/api/v1/context", json=ctx)
     assert r.status_code == 200, r.text
     rules = ContextRules()
-    target = context_weights(ProductionContext(**ctx), rules)
+    target = context_weights(ProductionContext.model_validate(ctx), rules)
     expected = apply_floor(rules.alpha * explicit + (1 - rules.alpha) * target, rules.floor)
     assert r.json()["requested"] == pytest.approx(expected.tolist())
 
@@ -275,7 +288,7 @@ async def test_interleaved_puts_each_get_their_own_result_version_and_audit_row(
         assert x["requested"] == pytest.approx(np.array(x["sent"]) / sum(x["sent"]))
     records = [r for r in rows(service, "priorities", 50) if r["id"] > start_row]
     assert len(records) == 12
-    by_version = {int(re.search(r"-> (\d+),", r["detail"]).group(1)): r for r in records}
+    by_version = {version_in(r["detail"]): r for r in records}
     for x in answers:
         rec = by_version[x["version"]]
         assert rec["new"] == pytest.approx(x["requested"])

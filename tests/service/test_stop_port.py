@@ -143,7 +143,7 @@ def test_missing_wrong_and_viewer_keys_change_nothing(svc: tuple[Service, int]) 
 def test_wrong_keys_are_throttled_like_rest(svc: tuple[Service, int]) -> None:
     service, port = svc
     _running(service)
-    codes = []
+    codes: list[int] = []
     for _ in range(5):
         codes.append(_post(port, "/estop", "guess-" + str(len(codes))).status_code)
         if codes[-1] == 429:
@@ -186,8 +186,8 @@ def test_bodies_paths_and_methods_refused(svc: tuple[Service, int]) -> None:
         ("POST", "/reset", 404),
         ("POST", "/start", 404),
     ]:
-        r = httpx.request(method, _stop_url(port, path), headers=auth, timeout=10.0)
-        assert r.status_code == status, (method, path, r.status_code)
+        resp = httpx.request(method, _stop_url(port, path), headers=auth, timeout=10.0)
+        assert resp.status_code == status, (method, path, resp.status_code)
     assert _raw(port, b"BREW /estop HTTP/1.0\r\n\r\n").split(b" ", 2)[1] in (b"405", b"501")
     time.sleep(0.3)
     assert _state(service) == "running"

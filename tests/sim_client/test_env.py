@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import warnings
+from typing import Any
 
 import gymnasium as gym
 import mo_gymnasium as mo_gym
@@ -13,7 +14,16 @@ from mo_gymnasium.wrappers import LinearReward, MORecordEpisodeStatistics
 
 import sim_client
 from sim_client import layout
+from sim_client.config import CellConfig
+from sim_client.env import SortingCellEnv
 from sim_client.scripted import scripted_action
+
+
+def make_env(**kwargs: Any) -> SortingCellEnv:
+    """gym.make's environment, unwrapped: the registered id builds a SortingCellEnv."""
+    env = gym.make("SortingCell-v0", **kwargs).unwrapped
+    assert isinstance(env, SortingCellEnv)
+    return env
 
 
 def test_registered_on_import() -> None:
@@ -32,7 +42,7 @@ def test_passes_gymnasium_env_checker() -> None:
 
 
 def test_spaces_and_vector_reward() -> None:
-    env = gym.make("SortingCell-v0").unwrapped
+    env = make_env()
     assert env.observation_space.shape == (layout.OBSERVATION.size,)
     assert env.action_space.shape == (layout.ACTION.size,)
     assert env.reward_space.shape == (6,)
@@ -44,7 +54,7 @@ def test_spaces_and_vector_reward() -> None:
 
 
 def test_episode_rewards_sum_to_final_scores() -> None:
-    env = gym.make("SortingCell-v0", config=sim_client.config.CellConfig(time_cap=30.0)).unwrapped
+    env = make_env(config=CellConfig(time_cap=30.0))
     env.reset(seed=11)
     total = np.zeros(6)
     action = scripted_action()
@@ -59,7 +69,7 @@ def test_episode_rewards_sum_to_final_scores() -> None:
 
 
 def test_weights_are_in_the_observation_and_can_change_mid_episode() -> None:
-    env = gym.make("SortingCell-v0").unwrapped
+    env = make_env()
     w = np.array([0.5, 0.1, 0.1, 0.1, 0.1, 0.1])
     obs, _ = env.reset(seed=1, options={"weights": w})
     np.testing.assert_allclose(obs[layout.OBSERVATION.slice("weights")], w, atol=1e-6)
@@ -73,7 +83,7 @@ def test_weights_are_in_the_observation_and_can_change_mid_episode() -> None:
 
 def test_same_seed_gives_same_episode() -> None:
     def run(seed: int) -> dict:
-        env = gym.make("SortingCell-v0", config=sim_client.config.CellConfig(time_cap=20.0)).unwrapped
+        env = make_env(config=CellConfig(time_cap=20.0))
         env.reset(seed=seed)
         while True:
             _, _, term, trunc, info = env.step(scripted_action())
@@ -97,7 +107,7 @@ def test_mo_gymnasium_wrappers_run_unmodified() -> None:
 
 
 def test_one_step_is_one_decision_of_held_ticks() -> None:
-    env = gym.make("SortingCell-v0").unwrapped
+    env = make_env()
     env.reset(seed=3)
     ticks0 = env.ticks
     env.step(scripted_action())

@@ -102,7 +102,8 @@ def test_throughput_measures_the_arm_not_the_arrivals(quiet: CellConfig) -> None
 def test_every_episode_exposes_the_controller_to_a_person() -> None:
     cell = Cell(CellConfig())
     for seed in range(700, 710):
-        assert cell.reset(seed) is None and cell.person.visits
+        cell.reset(seed)
+        assert cell.person.visits
         assert cell.person.visits[0].start <= 10.0
 
 

@@ -19,7 +19,7 @@ FACT_MASSES = {
     "wrist_2_link": 1.219,
     "wrist_3_link": 0.1879,
 }
-FACT_OBJECTS = {  # type: (count, L, W, H mm, mass kg, station)
+FACT_OBJECTS = {  # kind: (count, L, W, H mm, mass kg, station)
     "cube": (5, 50, 50, 50, 0.125, "high"),
     "long_narrow_prism": (3, 100, 30, 30, 0.090, "medium"),
     "short_wide_prism": (2, 60, 50, 30, 0.090, "low"),

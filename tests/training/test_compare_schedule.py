@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 from training.compare import next_task, run_machines
 
 
@@ -31,5 +33,10 @@ def test_queue_order_is_kept_otherwise() -> None:
 
 def test_the_tables_name_each_cpu_the_runs_trained_on() -> None:
     epyc = {"cpu": "AMD EPYC", "simd": "avx2"}
-    runs = [{"machine": epyc}, {"machine": epyc}, {"machine": {"cpu": "Xeon", "simd": "avx512f"}}, {"machine": {}}]
+    runs: list[dict[str, Any]] = [
+        {"machine": epyc},
+        {"machine": epyc},
+        {"machine": {"cpu": "Xeon", "simd": "avx512f"}},
+        {"machine": {}},
+    ]
     assert run_machines(runs) == ["AMD EPYC (avx2): 2 runs", "CPU not recorded: 1 runs", "Xeon (avx512f): 1 runs"]

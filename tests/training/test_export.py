@@ -155,6 +155,7 @@ def test_a_set_point_that_is_not_the_snapshot_is_refused(tmp_path: Path) -> None
 def test_export_run_deploys_the_set_point_the_race_ran(tmp_path: Path) -> None:
     """The entry the service loads scores, seed for seed, what the trainer's race and certification
     scored for that set point (training.selection_pool.run_one on ("constant", action))."""
+    from policy_store.archive import LoadedArchive
     from policy_store.store import PolicyStore
     from sim_client.cell import Cell
     from sim_client.config import CellConfig
@@ -179,7 +180,9 @@ def test_export_run_deploys_the_set_point_the_race_ran(tmp_path: Path) -> None:
     (run / "run.json").write_text(json.dumps(summary))
     export_run(run, arch)
     store = PolicyStore(manifest_layouts(), expected_config_hash=CellConfig().config_hash())
-    entry = store.load(arch).entries[0]
+    loaded = store.load(arch)
+    assert isinstance(loaded, LoadedArchive)  # a store with sessions: its entries can act
+    entry = loaded.entries[0]
     np.testing.assert_array_equal(entry.act_raw(random_observations(1)[0]), AT_BOUND)
     seed = 20_010
     raced = run_one(("constant", AT_BOUND), w, seed, Cell(CellConfig()))

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 import pytest
@@ -20,7 +20,9 @@ class Fake:
     2-episode estimate would believe, and what fresh episodes would not confirm.
     """
 
-    def __init__(self, means: dict[int, float], lucky: dict[int, float] | None = None, lucky_n: int = 2) -> None:
+    def __init__(
+        self, means: Mapping[int, float | np.ndarray], lucky: dict[int, float] | None = None, lucky_n: int = 2
+    ) -> None:
         self.means, self.lucky, self.lucky_n = means, lucky or {}, lucky_n
         self.collide: set[int] = set()
         self.calls: list[tuple[int, int | None, int]] = []

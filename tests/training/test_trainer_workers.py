@@ -10,6 +10,7 @@ from __future__ import annotations
 import csv
 import json
 from pathlib import Path
+from typing import Any
 
 from sim_client.config import CellConfig
 from training.apo_morl import ApoMorlTrainer
@@ -20,7 +21,7 @@ from training.interface import TrainRequest
 TIMING = {"wall_s", "updates_per_s", "ticks_per_s"}
 
 
-def _train(out: Path, workers: int) -> tuple[dict[str, object], list[dict[str, str]]]:
+def _train(out: Path, workers: int) -> tuple[dict[str, Any], list[dict[str, str]]]:
     # Episodes of 6 s: the race still ranks them (a part or two is placed), and the test stays short.
     cell = CellConfig(time_cap=6.0)
     cfg = config_for(TrainRequest("apo-morl", 3, 1_200, out, cell_config=cell))

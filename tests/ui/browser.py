@@ -21,7 +21,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from playwright.sync_api import Browser, Page, Playwright, sync_playwright
+from playwright.sync_api import Browser, Page, Playwright, ViewportSize, sync_playwright
 
 CHROMIUM = Path("/usr/bin/chromium")
 #: No GPU, no sandbox (root in a container), and nothing that phones home: the machine has no internet.
@@ -35,7 +35,7 @@ ARGS = [
     "--disable-component-update",
     "--disable-sync",
 ]
-VIEWPORT = {"width": 1600, "height": 1180}
+VIEWPORT: ViewportSize = {"width": 1600, "height": 1180}
 
 
 def launch(pw: Playwright, no_raise: bool = False) -> Browser:

@@ -162,6 +162,7 @@ def test_slider_changes_the_priorities_through_rest(browser: Browser, svc: Servi
         return w if abs(w["safety"] - 0.6) < 0.011 else None
 
     weights = wait_for(safety, what="safety weight 0.6 over REST")
+    assert weights is not None  # wait_for returns only a truthy value
     assert abs(sum(weights.values()) - 1.0) < 1e-9
     # The other five shared the remaining 0.4 in their old proportions (equal here).
     assert all(abs(weights[o] - 0.08) < 0.011 for o in OBJ[:5])
