@@ -538,15 +538,29 @@ class Container:
         self._log.close()
 
 
+#: What the OCI runtime prints when it failed before the container's process began: runc
+#: copies its own binary into a sealed memfd at each start, and the seal can fail with EBUSY
+#: (seen once in CI on 2026-12-25, in a run where every other container started).
+RUNTIME_START_FAILURES = ("sealing memfd copy",)
+
+
 def run_once(
     engine: Engine, cmd: Sequence[str], env: dict[str, str] | None = None, image: str = IMAGE, timeout: float = 300
 ) -> tuple[int, str]:
-    """Run cmd in a fresh container to its end; (exit code, output). Raises EngineError on timeout."""
-    with Container(engine, image, cmd, env) as c:
-        rc = c.wait(timeout)
-        if rc is None:
-            raise EngineError(f"{' '.join(cmd)} still running after {timeout:.0f} s:\n{_tail(c.logs())}")
-        return rc, c.logs()
+    """Run cmd in a fresh container to its end; (exit code, output). Raises EngineError on timeout.
+
+    A start that the runtime itself failed (RUNTIME_START_FAILURES: our command never ran) is
+    tried once more; any other exit is the command's and is returned as it is.
+    """
+    for attempt in range(2):
+        with Container(engine, image, cmd, env) as c:
+            rc = c.wait(timeout)
+            if rc is None:
+                raise EngineError(f"{' '.join(cmd)} still running after {timeout:.0f} s:\n{_tail(c.logs())}")
+            out = c.logs()
+        if rc == 0 or attempt or not any(m in out for m in RUNTIME_START_FAILURES):
+            return rc, out
+    raise AssertionError("unreachable")
 
 
 def main() -> None:
