@@ -113,25 +113,25 @@ def run_all(
     bar.close()
 
 
+def _tally(names: Sequence[str]) -> list[str]:
+    """'name: n runs' for each distinct name, sorted."""
+    counts: dict[str, int] = {}
+    for name in names:
+        counts[name] = counts.get(name, 0) + 1
+    return [f"{name}: {n} runs" for name, n in sorted(counts.items())]
+
+
 def run_machines(results: Sequence[dict[str, Any]]) -> list[str]:
     """The distinct CPUs the runs trained on, with how many runs each (raw files before
     09fa809 name no CPU): RL results follow the machine's float rounding."""
-    counts: dict[str, int] = {}
-    for r in results:
-        m = r.get("machine") or {}
-        name = f"{m['cpu']} ({m.get('simd', '?')})" if "cpu" in m else "CPU not recorded"
-        counts[name] = counts.get(name, 0) + 1
-    return [f"{name}: {n} runs" for name, n in sorted(counts.items())]
+    machines = [r.get("machine") or {} for r in results]
+    return _tally([f"{m['cpu']} ({m.get('simd', '?')})" if "cpu" in m else "CPU not recorded" for m in machines])
 
 
 def run_commits(results: Sequence[dict[str, Any]]) -> list[str]:
     """The distinct commits the runs' code came from, with how many runs each (raw files
     before the record name none): a fix to the cell changes results but not its config hash."""
-    counts: dict[str, int] = {}
-    for r in results:
-        name = r.get("code_commit") or "commit not recorded"
-        counts[name] = counts.get(name, 0) + 1
-    return [f"{name}: {n} runs" for name, n in sorted(counts.items())]
+    return _tally([r.get("code_commit") or "commit not recorded" for r in results])
 
 
 def load_results(out_dir: Path) -> list[dict[str, Any]]:

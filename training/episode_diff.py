@@ -42,6 +42,9 @@ def distinct_entries(archive: Path) -> list[str]:
 
 
 def _episodes(archive: str, entry_id: str, seeds: Sequence[int]) -> list[dict[str, Any]]:
+    # Written out rather than taken from training.assess: this runs against an older
+    # checkout's packages too, so it may use only what those already had (run_episodes,
+    # PolicyStore, FixedAction), not a helper added since.
     from policy_store import PolicyStore
     from sim_client.cell import Cell
     from sim_client.config import CellConfig
