@@ -16,6 +16,7 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
+from prometheus_client.parser import text_string_to_metric_families
 
 from policy_store.synthetic import build_archive
 from sim_client.config import CellConfig
@@ -35,6 +36,12 @@ PASSWORDS = {
 }
 #: Seconds for a service to become ready; raise it on a machine that is busy with other work.
 START_TIMEOUT = float(os.environ.get("APO_TEST_START_TIMEOUT", "90"))
+# How late a tick may start before a test blames its input for holding the loop up. The core
+# is a SCHED_FIFO process of its own, so a request cannot take its CPU; what is left on a VM is
+# the host taking the vCPU. With both cores loaded and no request at all, 69 of 4 712 ticks
+# (240 s) started 50-100 ms late, none later, and the loop missed 117 deadlines: so a test
+# cannot ask for zero misses, but input that held the loop up longer shows as one tick that late.
+STALL_S = 0.1
 
 
 def free_port() -> int:
@@ -155,6 +162,15 @@ class Service:
             if line.startswith(prefix + " ") or (not labels and line.startswith(name + "{")):
                 total += float(line.rsplit(" ", 1)[1])
         return total
+
+    def stalled_ticks(self) -> float:
+        """Ticks so far that started more than STALL_S after their deadline (the loop's lateness histogram)."""
+        auth = {"Authorization": f"Bearer {self.key('viewer')}"}
+        text = httpx.get(f"{self.url}/metrics", headers=auth, timeout=5.0).text  # one scrape: both counts agree
+        (family,) = (f for f in text_string_to_metric_families(text) if f.name == "apo_tick_lateness_seconds")
+        samples = {(s.name, s.labels.get("le")): s.value for s in family.samples}
+        ticks = samples[("apo_tick_lateness_seconds_count", None)]
+        return ticks - samples[("apo_tick_lateness_seconds_bucket", str(STALL_S))]
 
     def wait_ticks(self, n: int, timeout: float = 30.0) -> None:
         start = self.metric("apo_ticks_total")

@@ -75,19 +75,14 @@ def state(svc: Service) -> dict:
     }
 
 
-def missed(svc: Service) -> int:
-    with svc.client("viewer") as c:
-        return int(c.get("/api/v1/status").json()["loop"]["missed"])
-
-
 @pytest.fixture
 def unchanged(service: Service) -> Iterator[None]:
-    """The test's requests are all refused: nothing they touch may change, the loop misses nothing."""
-    before, m = state(service), missed(service)
+    """The test's requests are all refused: nothing they touch may change, no tick is held up."""
+    before, stalls = state(service), service.stalled_ticks()
     yield
     service.wait_ticks(5)
     # Read the counter first: the burst of reads that state() makes is not the test's input.
-    assert missed(service) == m
+    assert service.stalled_ticks() == stalls
     assert state(service) == before
 
 

@@ -2,7 +2,8 @@
 
 Bombs, a 200 000-file tar, a truncated gzip, path traversal, links and a FIFO, as tar(.gz)
 and zip. After each: the active archive is unchanged, the staging and archive directories
-hold what they held before, the refusal is audited, and the control loop missed no deadline.
+hold what they held before, the refusal is audited, and no tick of the control loop started
+more than STALL_S late (tests/service/conftest.py says why that bound and not zero misses).
 The limits are lowered for the module's service (24 MiB expanded, 16 MiB a file), so the bombs
 stay small to build; the file count keeps its default of 1000.
 """
@@ -21,7 +22,7 @@ from pathlib import Path
 import pytest
 
 from service.upload import Limits, Refusal, UploadError, extract, unpack
-from tests.service.conftest import Service, start_service
+from tests.service.conftest import STALL_S, Service, start_service
 
 MiB = 1 << 20
 LIMITS_ENV = {
@@ -189,6 +190,7 @@ def test_hostile_upload_is_refused_quickly_and_leaves_nothing(
     with svc.client("admin") as c:
         before = c.get("/api/v1/archive").json()
         missed = c.get("/api/v1/status").json()["loop"]["missed"]
+        stalls = svc.stalled_ticks()
         t0 = time.monotonic()
         r = c.post("/api/v1/archive", files={"archive": (f"{name}.bin", data, "application/octet-stream")})
         elapsed = time.monotonic() - t0
@@ -198,7 +200,8 @@ def test_hostile_upload_is_refused_quickly_and_leaves_nothing(
         assert detail["loc"] == ["body", "archive"] and detail["type"] == kind, detail
         assert c.get("/api/v1/archive").json() == before
         svc.wait_ticks(5)  # a tick stalled by the upload would show up as missed by now
-        assert c.get("/api/v1/status").json()["loop"]["missed"] == missed
+        missed = c.get("/api/v1/status").json()["loop"]["missed"] - missed
+        assert svc.stalled_ticks() == stalls, f"{name}: a tick started over {STALL_S} s late ({missed} missed)"
         rec = c.get("/api/v1/audit", params={"action": "upload_refused", "limit": 1}).json()["records"][0]
     assert rec["new"] == f"{name}.bin" and rec["detail"].startswith(f"{kind}:"), rec
     assert rec["actor"] == "admin-key" and rec["role"] == "admin"
