@@ -29,3 +29,13 @@ def no_mujoco_log() -> Iterator[None]:
     yield
     after = path.stat().st_size if path.exists() else -1
     assert after == before, f"a test made MuJoCo write {path}: {path.read_text()[-500:]}"
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """Files with a slow or container test run first, each file's tests kept together and in order.
+
+    The suite runs on two workers with --dist loadfile, which hands out whole files in this
+    order; a long file handed out last leaves one worker idle while the other finishes it.
+    """
+    heavy = {item.path for item in items if item.get_closest_marker("slow") or item.get_closest_marker("container")}
+    items.sort(key=lambda item: item.path not in heavy)  # stable: files stay contiguous

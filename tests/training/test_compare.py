@@ -1,4 +1,4 @@
-"""`apo-morl compare` writes raw JSON, tables and plots; the Ray path works on a local instance."""
+"""`apo-morl compare` writes raw JSON, tables and plots (the Ray path: test_compare_ray.py)."""
 
 from __future__ import annotations
 
@@ -74,33 +74,3 @@ def test_no_run_writes_interim_tables_from_the_finished_runs_only(tmp_path: Path
     md = (tmp_path / "results.md").read_text()
     assert "| scripted | 1 |" in md and "nsga2" not in md.split("## Hypervolume")[1].split("##")[0]
     assert "| apo-morl | 10 training seeds | 0 | not judged |" in md
-
-
-@pytest.mark.slow
-def test_compare_on_local_ray(tmp_path: Path) -> None:
-    pytest.importorskip("ray")
-    res = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "apo_morl",
-            "compare",
-            "--algos",
-            "scripted,nsga2",
-            "--seeds",
-            "1",
-            "--budget",
-            "smoke",
-            "--out",
-            str(tmp_path),
-            "--ray",
-            "--no-progress",
-        ],
-        capture_output=True,
-        text=True,
-        timeout=1200,
-        check=False,
-    )
-    assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-4000:]
-    assert (tmp_path / "raw" / "nsga2_seed0.json").exists()
-    assert (tmp_path / "results.md").exists()
