@@ -227,6 +227,13 @@ def compare(
             help="Run the missing (algorithm, seed) pairs; --no-run writes the tables of the finished ones only."
         ),
     ] = True,
+    redeploy_from: Annotated[
+        Path | None,
+        typer.Option(
+            help="Do not train: deploy this earlier comparison's runs (its --out) again on this checkout's cell, "
+            "with the same test seeds, and write the tables of that (training/redeploy.py)."
+        ),
+    ] = None,
 ) -> None:
     """Every algorithm x seed on one budget: raw JSON, Markdown/CSV tables and PNG plots."""
     _need_train_extra()
@@ -241,9 +248,39 @@ def compare(
             f"unknown algorithms {unknown}; choose from {', '.join(ALGO_NAMES)}", param_hint="--algos"
         )
     overrides = parse_overrides(apo_set or [])
+    if redeploy_from is not None:
+        from training.redeploy import REDEPLOYABLE
+
+        if not (redeploy_from / "raw").is_dir():
+            raise typer.BadParameter(
+                f"{redeploy_from} has no raw/: give an earlier compare's --out", param_hint="--redeploy-from"
+            )
+        if redeploy_from.resolve() == out.resolve():
+            raise typer.BadParameter(
+                "give another --out: redeploying writes new raw files", param_hint="--redeploy-from"
+            )
+        if overrides:
+            raise typer.BadParameter("--apo-set changes training; redeploying trains nothing", param_hint="--apo-set")
+        if cannot := [a for a in names if a not in REDEPLOYABLE]:
+            raise typer.BadParameter(
+                f"{', '.join(cannot)} cannot be deployed again without training; choose from {', '.join(REDEPLOYABLE)}",
+                param_hint="--algos",
+            )
     command = "apo-morl " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     summary = run_compare(
-        names, list(range(seeds)), budget, out, workers, ray_address, ray, command, progress, rescore, overrides, run
+        names,
+        list(range(seeds)),
+        budget,
+        out,
+        workers,
+        ray_address,
+        ray,
+        command,
+        progress,
+        rescore,
+        overrides,
+        run,
+        redeploy_from,
     )
     for algo, row in sorted(summary["algorithms"].items(), key=lambda kv: -kv[1]["hv_mean"]):
         console.print(f"{algo:10s} HV {row['hv_mean']:.4f} ± {row['hv_std']:.4f}  EUM {row['eum_mean']:.4f}")

@@ -29,6 +29,7 @@ from sim_client.layout import OBJECTIVES
 from training.algorithms import DEPENDS
 from training.bars import RULES, judge, markdown
 from training.paired import ALPHA, paired_verdict
+from training.redeploy import redeploy_one
 from training.runs import rescore, run_one
 
 log = logging.getLogger(__name__)
@@ -36,9 +37,19 @@ REFERENCE = "apo-morl"
 BASELINE = "scripted"
 
 
-def _task(algorithm: str, seed: int, budget: str, out_dir: str, overrides: dict[str, Any] | None = None) -> str:
+def _task(
+    algorithm: str,
+    seed: int,
+    budget: str,
+    out_dir: str,
+    overrides: dict[str, Any] | None = None,
+    redeploy_from: str | None = None,
+) -> str:
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    run_one(algorithm, seed, budget, Path(out_dir), overrides=overrides)
+    if redeploy_from is not None:
+        redeploy_one(algorithm, seed, Path(redeploy_from), Path(out_dir))
+    else:
+        run_one(algorithm, seed, budget, Path(out_dir), overrides=overrides)
     return f"{algorithm}/{seed}"
 
 
@@ -73,14 +84,20 @@ def run_all(
     use_ray: bool = False,
     progress: bool = True,
     overrides: dict[str, Any] | None = None,
+    redeploy_from: Path | None = None,
 ) -> None:
-    """Run every missing (algorithm, seed) pair, `workers` at a time; `overrides` set APO-MORL config fields."""
+    """Run every missing (algorithm, seed) pair, `workers` at a time; `overrides` set APO-MORL config fields.
+
+    With `redeploy_from`, a run is not trained but the source comparison's run deployed again
+    on this checkout's cell (training.redeploy)."""
     queue: list[Task] = [(a, s) for s in seeds for a in algorithms if not raw_path(out_dir, a, s).exists()]
     if not queue:
         return
     from tqdm import tqdm
 
-    bar = tqdm(total=len(queue), desc=f"compare ({budget})", unit="run", disable=not progress)
+    source = None if redeploy_from is None else str(redeploy_from)
+    desc = f"compare ({budget})" if source is None else f"redeploy ({budget})"
+    bar = tqdm(total=len(queue), desc=desc, unit="run", disable=not progress)
     if ray_address is not None or use_ray:
         import ray
 
@@ -90,7 +107,7 @@ def run_all(
         while queue or in_flight:
             while len(in_flight) < workers and (t := next_task(queue, {*queue, *in_flight.values()})):
                 queue.remove(t)
-                in_flight[remote.remote(t[0], t[1], budget, str(out_dir), overrides)] = t
+                in_flight[remote.remote(t[0], t[1], budget, str(out_dir), overrides, source)] = t
             done, _ = ray.wait(list(in_flight), num_returns=1)
             for ref in done:
                 in_flight.pop(ref)
@@ -104,7 +121,7 @@ def run_all(
             while queue or running:
                 while len(running) < workers and (t := next_task(queue, {*queue, *running.values()})):
                     queue.remove(t)
-                    running[pool.submit(_task, t[0], t[1], budget, str(out_dir), overrides)] = t
+                    running[pool.submit(_task, t[0], t[1], budget, str(out_dir), overrides, source)] = t
                 finished, _ = wait(running, return_when=FIRST_COMPLETED)
                 for fut in finished:
                     running.pop(fut)
@@ -132,6 +149,12 @@ def run_commits(results: Sequence[dict[str, Any]]) -> list[str]:
     """The distinct commits the runs' code came from, with how many runs each (raw files
     before the record name none): a fix to the cell changes results but not its config hash."""
     return _tally([r.get("code_commit") or "commit not recorded" for r in results])
+
+
+def redeployed_from(results: Sequence[dict[str, Any]]) -> list[str]:
+    """For runs deployed again on another cell (training.redeploy): the source's commits, with how many runs each."""
+    again = [r["redeployed"] for r in results if "redeployed" in r]
+    return _tally([r.get("source_code_commit") or "commit not recorded" for r in again])
 
 
 def load_results(out_dir: Path) -> list[dict[str, Any]]:
@@ -383,6 +406,14 @@ def write_tables(summary: dict[str, Any], out_dir: Path, header: dict[str, Any])
         f"Tables built on: {header['machine']}  ",
         f"Runs trained on: {'; '.join(header.get('run_machines') or ['not recorded'])}  ",
         f"Code of the runs: {'; '.join(header.get('run_commits') or ['not recorded'])}  ",
+        *(
+            [
+                "Trained by an earlier comparison and deployed again on the cell of the code above "
+                f"(training/redeploy.py); that comparison's code: {'; '.join(header['redeployed_from'])}  "
+            ]
+            if header.get("redeployed_from")
+            else []
+        ),
         f"Generated: {header['generated']}  ",
         f"Wall time of this command: {header['wall_s'] / 60:.1f} min",
         *_bars_section(summary),
@@ -531,9 +562,11 @@ def compare(
     rescore_existing: bool = False,
     overrides: dict[str, Any] | None = None,
     run_missing: bool = True,
+    redeploy_from: Path | None = None,
 ) -> dict[str, Any]:
     """Run the missing (algorithm, seed) pairs (unless `run_missing` is off), then write the tables
-    and plots of every finished one: a comparison still under way gets interim tables."""
+    and plots of every finished one: a comparison still under way gets interim tables.
+    `redeploy_from`: deploy that comparison's runs again on this cell instead of training."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -544,7 +577,7 @@ def compare(
         for path in tqdm(existing, desc="rescore", unit="run", disable=not progress):
             rescore(path)
     if run_missing:
-        run_all(algorithms, seeds, budget, out_dir, workers, ray_address, use_ray, progress, overrides)
+        run_all(algorithms, seeds, budget, out_dir, workers, ray_address, use_ray, progress, overrides, redeploy_from)
     results = [r for r in load_results(out_dir) if r["algorithm"] in algorithms and r["seed"] in seeds]
     summary = summarise(results)
     header = {
@@ -557,6 +590,7 @@ def compare(
         "overrides": dict(overrides or {}),
         "run_machines": run_machines(results),
         "run_commits": run_commits(results),
+        "redeployed_from": redeployed_from(results),
     }
     summary["header"] = header
     summary["bars"] = [b.to_dict() for b in judge(summary)]

@@ -14,7 +14,7 @@ from policy_store.machine import machine_info
 from sim_client.config import CellConfig
 from training.algorithms import ALGORITHMS, TrainRequest
 from training.config import BUDGET_TICKS
-from training.evaluate import EvalProtocol, evaluate_front, front_metrics, point_metrics
+from training.evaluate import EvalProtocol, FrontResult, evaluate_front, front_metrics, point_metrics
 from training.provenance import code_commit
 
 log = logging.getLogger(__name__)
@@ -100,22 +100,14 @@ def run_one(
             "episodes": proto.episodes,
             "seeds": list(proto.episode_seeds()),
         },
-        "front": {
-            "preferences": front.preferences.tolist(),
-            "points": front.points.tolist(),
-            "ci95": front.ci95.tolist(),
-            "kpis": front.kpis,
-            "labels": front.labels,
-            "scores": front.scores.tolist(),
-            "collisions": front.collisions.tolist(),
-        },
+        "front": front_record(front),
         "machine": machine_info(),
         "code_commit": code_commit(),
         "cell_config_hash": cell_config.config_hash(),
     }
     raw = Path(out_dir) / "raw" / f"{algorithm}_seed{seed}.json"
     raw.parent.mkdir(parents=True, exist_ok=True)
-    raw.write_text(json.dumps(result, indent=2, default=_json_default))
+    raw.write_text(json.dumps(result, indent=2, default=json_default))
     log.info(
         "%s seed %d: HV %.4f (train %.0f s, eval %.0f s)",
         algorithm,
@@ -125,6 +117,19 @@ def run_one(
         eval_wall,
     )
     return result
+
+
+def front_record(front: FrontResult) -> dict[str, Any]:
+    """A front as raw files store it: per preference, the mean, CI, KPIs, label, episode scores, collisions."""
+    return {
+        "preferences": front.preferences.tolist(),
+        "points": front.points.tolist(),
+        "ci95": front.ci95.tolist(),
+        "kpis": front.kpis,
+        "labels": front.labels,
+        "scores": front.scores.tolist(),
+        "collisions": front.collisions.tolist(),
+    }
 
 
 def rescore(raw: Path) -> dict[str, Any]:
@@ -139,11 +144,11 @@ def rescore(raw: Path) -> dict[str, Any]:
     result["metrics"] = point_metrics(
         np.asarray(front["points"], dtype=np.float64), np.asarray(front["preferences"], dtype=np.float64), MC_SAMPLES
     )
-    raw.write_text(json.dumps(result, indent=2, default=_json_default))
+    raw.write_text(json.dumps(result, indent=2, default=json_default))
     return result
 
 
-def _json_default(o: Any) -> Any:
+def json_default(o: Any) -> Any:
     if isinstance(o, np.generic):
         return o.item()
     if isinstance(o, np.ndarray):

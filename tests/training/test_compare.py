@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import json
 import re
 import subprocess
 import sys
@@ -10,25 +11,28 @@ from pathlib import Path
 
 import pytest
 
+from training.redeploy import RedeployError, deploy_rule, redeploy_one
+
+#: The smoke comparison of these tests, up to its --out directory.
+COMPARE = [
+    sys.executable,
+    "-m",
+    "apo_morl",
+    "compare",
+    "--algos",
+    "apo-morl,scripted,nsga2",
+    "--seeds",
+    "2",
+    "--budget",
+    "smoke",
+    "--out",
+    "OUT",
+]
+
 
 def _compare(out: Path, *extra: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "apo_morl",
-            "compare",
-            "--algos",
-            "apo-morl,scripted,nsga2",
-            "--seeds",
-            "2",
-            "--budget",
-            "smoke",
-            "--out",
-            str(out),
-            "--no-progress",
-            *extra,
-        ],
+        [*COMPARE[:-1], str(out), "--no-progress", *extra],
         capture_output=True,
         text=True,
         timeout=1800,
@@ -59,6 +63,44 @@ def test_compare_local_pool(tmp_path: Path) -> None:
     # A second call finds every run done and only rebuilds the tables.
     again = _compare(tmp_path)
     assert again.returncode == 0
+    # Deployed again without training, on the same cell: every front exactly as measured.
+    redeployed = tmp_path / "redeployed"
+    res = subprocess.run(
+        [*COMPARE[:-1], str(redeployed), "--no-progress", "--redeploy-from", str(tmp_path)],
+        capture_output=True,
+        text=True,
+        timeout=900,
+        check=False,
+    )
+    assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-4000:]
+    for src in sorted((tmp_path / "raw").glob("*.json")):
+        old, new = json.loads(src.read_text()), json.loads((redeployed / "raw" / src.name).read_text())
+        assert new["front"]["labels"] == old["front"]["labels"] and new["front"]["points"] == old["front"]["points"]
+        assert new["redeployed"]["source"] == str(src) and new["train_wall_s"] == old["train_wall_s"]
+    assert "deployed again on the cell of the code above" in (redeployed / "results.md").read_text()
+    # A source whose run directory deploys another policy than its raw file names is refused.
+    raw = json.loads((tmp_path / "raw" / "nsga2_seed0.json").read_text())
+    raw["front"]["labels"][1] = "individual99"
+    (tmp_path / "raw" / "nsga2_seed0.json").write_text(json.dumps(raw))
+    with pytest.raises(RedeployError, match=r"deploys individual\d+ at preference 1, the source individual99"):
+        redeploy_one("nsga2", 0, tmp_path, tmp_path / "tampered")
+    assert not (tmp_path / "tampered" / "raw").exists()
+
+
+def test_redeploy_refuses_what_it_cannot_rebuild(tmp_path: Path) -> None:
+    (tmp_path / "src" / "raw").mkdir(parents=True)
+    with pytest.raises(RedeployError, match="ppo cannot be deployed again without training"):
+        deploy_rule("ppo", tmp_path / "src" / "runs", 0)
+    with pytest.raises(RedeployError, match="spea2 seed 3 has not finished"):
+        redeploy_one("spea2", 3, tmp_path / "src", tmp_path / "out")
+    res = subprocess.run(
+        [*COMPARE[:-1], str(tmp_path / "out"), "--redeploy-from", str(tmp_path / "src"), "--algos", "scripted,ppo"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=False,
+    )
+    assert res.returncode == 2 and "ppo cannot be deployed again without training" in res.stdout + res.stderr
 
 
 def test_no_run_writes_interim_tables_from_the_finished_runs_only(tmp_path: Path) -> None:

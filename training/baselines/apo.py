@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from collections.abc import Callable, Mapping
 from dataclasses import fields
+from pathlib import Path
 from typing import Any, get_args, get_type_hints
 
 import numpy as np
@@ -139,6 +140,17 @@ def make_deploy(
     return deploy
 
 
+def deploy_from_run(run_dir: Path, rule: str) -> tuple[Callable[[NDArray[np.float64]], Deployment], dict[str, Any]]:
+    """A finished run's archive deployed with `rule` (nearest or utility), and its run.json."""
+    missing = [p for p in (run_dir / "run.json", run_dir / "snapshots.pt") if not p.exists()]
+    if missing:
+        raise FileNotFoundError(f"{', '.join(map(str, missing))} missing: no finished apo-morl run in {run_dir}")
+    run: dict[str, Any] = json.loads((run_dir / "run.json").read_text())
+    snapshots = torch.load(run_dir / "snapshots.pt", weights_only=True)
+    deploy = make_deploy(run["archive"], snapshots, tuple(run["config"]["actor_hidden"]), rule, run_constants(run))
+    return deploy, run
+
+
 def reuse_with_utility(req: TrainRequest) -> Trained:
     """APO-MORL's finished run for this seed, deployed with the utility rule instead (no training)."""
     candidates = [req.out_dir, req.out_dir.parent.parent / "apo-morl" / f"seed{req.seed}"]
@@ -148,9 +160,7 @@ def reuse_with_utility(req: TrainRequest) -> Trained:
             f"apo-morl-utility reuses a finished apo-morl run; none for seed {req.seed} in "
             f"{' or '.join(str(c) for c in candidates)}: train apo-morl first"
         )
-    run = json.loads((run_dir / "run.json").read_text())
-    snapshots = torch.load(run_dir / "snapshots.pt", weights_only=True)
-    deploy = make_deploy(run["archive"], snapshots, tuple(run["config"]["actor_hidden"]), "utility", run_constants(run))
+    deploy, run = deploy_from_run(run_dir, "utility")
     return Trained(
         deploy,
         int(run["ticks"]),

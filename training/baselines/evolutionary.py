@@ -13,6 +13,8 @@ its one training episode.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -131,17 +133,11 @@ def train(req: TrainRequest, name: str) -> Trained:
     train_scores = 1.0 - np.atleast_2d(res.F)
     # Smoke runs re-run the front on 2 selection seeds, not 10: the same path, a fifth of the cost.
     selected, scores, selection_ticks, dropped = select(xs, cell, 2 if req.is_smoke else SELECTION_EPISODES)
-    policies = [FixedAction(x) for x in selected]
-    np.savez(req.out_dir / f"{name}_front.npz", x=xs, train_scores=train_scores, selected=selected, scores=scores)
-    if not policies:
+    np.savez(front_path(req.out_dir, name), x=xs, train_scores=train_scores, selected=selected, scores=scores)
+    if not len(selected):
         raise RuntimeError(f"{name}: every final individual collided on the selection seeds")
-
-    def deploy(w: NDArray[np.float64]) -> Deployment:
-        i = int(np.argmax(scores @ w))
-        return Deployment(policies[i], f"individual{i}", weight_blind=True)
-
     return Trained(
-        deploy,
+        front_deploy(selected, scores),
         problem.ticks,
         wall,
         curve.curve,
@@ -152,9 +148,36 @@ def train(req: TrainRequest, name: str) -> Trained:
             "final_individuals": len(xs),
             "dropped_for_collisions": dropped,
         },
-        n_policies=len(policies),
+        n_policies=len(selected),
         selection_ticks=selection_ticks,
     )
+
+
+def front_path(run_dir: Path, name: str) -> Path:
+    """Where a run keeps its final individuals, the selected ones and their selection means."""
+    return run_dir / f"{name}_front.npz"
+
+
+def front_deploy(
+    selected: NDArray[np.float64], scores: NDArray[np.float64]
+) -> Callable[[NDArray[np.float64]], Deployment]:
+    """For a preference w, the selected individual with the best w . (its selection mean)."""
+    policies = [FixedAction(x) for x in selected]
+
+    def deploy(w: NDArray[np.float64]) -> Deployment:
+        i = int(np.argmax(scores @ w))
+        return Deployment(policies[i], f"individual{i}", weight_blind=True)
+
+    return deploy
+
+
+def deploy_from_front(run_dir: Path, name: str) -> Callable[[NDArray[np.float64]], Deployment]:
+    """A finished run's deployment rule again, from its stored front (training.redeploy)."""
+    path = front_path(run_dir, name)
+    if not path.exists():
+        raise FileNotFoundError(f"{path} is missing: no finished {name} run in {run_dir}")
+    with np.load(path) as front:
+        return front_deploy(front["selected"], front["scores"])
 
 
 def select(

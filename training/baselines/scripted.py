@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -10,10 +12,15 @@ from training.evaluate import Deployment
 from training.interface import Trained, TrainRequest
 
 
-def train(req: TrainRequest) -> Trained:
+def deploy_rule() -> Callable[[NDArray[np.float64]], Deployment]:
+    """The same controller at every preference."""
     policy = ScriptedPolicy()
 
     def deploy(w: NDArray[np.float64]) -> Deployment:
         return Deployment(policy, "scripted", weight_blind=True)
 
-    return Trained(deploy, 0, 0.0, [], {"note": "fixed settings, nothing learned"})
+    return deploy
+
+
+def train(req: TrainRequest) -> Trained:
+    return Trained(deploy_rule(), 0, 0.0, [], {"note": "fixed settings, nothing learned"})

@@ -1,0 +1,108 @@
+"""A finished comparison's trained policies deployed again, on this checkout's cell, without training.
+
+A fix to the cell made after a comparison started (docs/training.md) leaves what the runs
+learned as it is, but can change how the policies they deploy fare. For each (algorithm,
+seed) this rebuilds the run's deployment rule from what the run stored (APO-MORL's run.json
+and snapshots, an evolutionary front's npz, the scripted controller), checks that it deploys
+at every preference the policy the source raw file names, evaluates it with that file's
+protocol and seeds on this checkout's cell, and writes a raw file of the same format.
+`apo-morl compare --redeploy-from SOURCE --out DIR` does this for the missing pairs and then
+builds the tables, so both cells' tables come from one code path.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from policy_store.machine import machine_info
+from training.evaluate import Deployment, EvalProtocol, evaluate_front, front_metrics
+from training.provenance import code_commit
+from training.runs import MC_SAMPLES, cell_config_for, front_record, json_default
+
+#: What each algorithm keeps of a finished run that its deployment rule can be rebuilt from.
+REDEPLOYABLE = ("scripted", "apo-morl", "apo-morl-utility", "nsga2", "spea2", "moead")
+
+
+class RedeployError(RuntimeError):
+    """The source cannot be deployed again as it was: a missing run, or another policy than it names."""
+
+
+def deploy_rule(algorithm: str, runs_dir: Path, seed: int) -> Callable[[NDArray[np.float64]], Deployment]:
+    """The deployment rule of `algorithm`'s finished run for `seed` under `runs_dir` (SOURCE/runs)."""
+    if algorithm == "scripted":
+        from training.baselines.scripted import deploy_rule as scripted_rule
+
+        return scripted_rule()
+    if algorithm in ("apo-morl", "apo-morl-utility"):
+        from training.baselines.apo import deploy_from_run
+
+        rule = "utility" if algorithm == "apo-morl-utility" else "nearest"
+        return deploy_from_run(runs_dir / "apo-morl" / f"seed{seed}", rule)[0]  # the utility rule reuses that run
+    if algorithm in ("nsga2", "spea2", "moead"):
+        from training.baselines.evolutionary import deploy_from_front
+
+        return deploy_from_front(runs_dir / algorithm / f"seed{seed}", algorithm)
+    raise RedeployError(
+        f"{algorithm} cannot be deployed again without training: only {', '.join(REDEPLOYABLE)} store "
+        "what their deployment rule is rebuilt from"
+    )
+
+
+def redeploy_one(algorithm: str, seed: int, source: Path, out_dir: Path) -> dict[str, Any]:
+    """SOURCE's (algorithm, seed) evaluated again on this cell; written to OUT/raw/ like a run's raw file."""
+    src_path = source / "raw" / f"{algorithm}_seed{seed}.json"
+    if not src_path.exists():
+        raise RedeployError(f"{src_path} is missing: {algorithm} seed {seed} has not finished in {source}")
+    src: dict[str, Any] = json.loads(src_path.read_text())
+    try:
+        deploy = deploy_rule(algorithm, source / "runs", seed)
+    except FileNotFoundError as exc:
+        raise RedeployError(f"{algorithm} seed {seed}: {exc} (the run directories are kept under SOURCE/runs)") from exc
+    proto = EvalProtocol(n_preferences=src["protocol"]["n_preferences"], episodes=src["protocol"]["episodes"])
+    if list(proto.episode_seeds()) != src["protocol"]["seeds"]:
+        raise RedeployError(
+            f"{src_path} was evaluated on seeds {src['protocol']['seeds']}, not this checkout's "
+            f"{list(proto.episode_seeds())}: the two would not be paired"
+        )
+    prefs = proto.preferences()
+    if not np.allclose(prefs, np.asarray(src["front"]["preferences"]), atol=1e-12):
+        raise RedeployError(f"{src_path} was evaluated at other preferences than this checkout's")
+    labels = [deploy(w).label for w in prefs]
+    pairs = enumerate(zip(labels, src["front"]["labels"], strict=True))
+    differ = [(i, new, old) for i, (new, old) in pairs if new != old]
+    if differ:
+        i, new, old = differ[0]
+        raise RedeployError(
+            f"{algorithm} seed {seed}: the rebuilt rule deploys {new} at preference {i}, the source {old} "
+            f"({len(differ)} of {len(labels)} differ): its run directory is not the run behind {src_path}"
+        )
+    cell_config = cell_config_for(src["budget"])
+    t0 = time.perf_counter()
+    front = evaluate_front(deploy, proto, cell_config)
+    result = {
+        **src,
+        "eval_wall_s": time.perf_counter() - t0,
+        "metrics": front_metrics(front, MC_SAMPLES),
+        "front": front_record(front),
+        "code_commit": code_commit(),
+        "cell_config_hash": cell_config.config_hash(),
+        "redeployed": {
+            "source": str(src_path),
+            "evaluated_on": machine_info(),
+            "source_code_commit": src.get("code_commit"),
+            "source_cell_config_hash": src.get("cell_config_hash"),
+            "source_collisions": int(np.sum(src["front"]["collisions"])),
+            "source_hypervolume": src["metrics"]["hypervolume"],
+        },
+    }
+    raw = out_dir / "raw" / f"{algorithm}_seed{seed}.json"
+    raw.parent.mkdir(parents=True, exist_ok=True)
+    raw.write_text(json.dumps(result, indent=2, default=json_default))
+    return result
