@@ -39,10 +39,12 @@ typecheck: $(VENV)/.full
 	$(BIN)/mypy && $(BIN)/mypy tests
 
 # Two workers (the 2-core edge box this is planned for; PYTEST_WORKERS=0 runs in one process).
-# A test file stays on one worker: module fixtures (a running service) start once.
+# A test file stays on one worker: module fixtures (a running service) start once. Files go
+# out in collection order, where tests/conftest.py puts the long ones first (xdist's own
+# reorder, by the number of tests in a file, would hand a long file with one test out last).
 PYTEST_WORKERS ?= 2
 pytest: $(VENV)/.full
-	$(BIN)/pytest -q --durations=15 -n $(PYTEST_WORKERS) --dist loadfile
+	$(BIN)/pytest -q --durations=15 -n $(PYTEST_WORKERS) --dist loadfile --no-loadscope-reorder
 
 # Train (the race, then the certification on held-out seeds: training/certify.py), export,
 # then judge the archive on fresh seeds as deployed (calibration, variance split,

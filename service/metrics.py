@@ -31,6 +31,12 @@ class Metrics:
         self.tick_lateness = Histogram(
             "apo_tick_lateness_seconds", "tick start after its deadline", buckets=BUCKETS, registry=r
         )
+        self.tick_interval = Histogram(
+            "apo_tick_interval_seconds",
+            "start of a tick to the start of the next (the period, plus whatever held the loop up)",
+            buckets=BUCKETS,
+            registry=r,
+        )
         self.switch_latency = Histogram(
             "apo_switch_latency_seconds",
             "request to the first tick on the new entry",

@@ -200,6 +200,7 @@ class Runtime:
         self.rest_tick: int | None = None
         self._compute: deque[float] = deque(maxlen=WINDOW)
         self._lateness: deque[float] = deque(maxlen=WINDOW)
+        self._last_started: float | None = None  # the last reported tick's start (monotonic s)
         self._inference: deque[float] = deque(maxlen=WINDOW)
         self._switch_latency: deque[float] = deque(maxlen=200)
         # Raw samples for the latency benchmark: 20 minutes of ticks, the last 5000 switches.
@@ -830,6 +831,11 @@ class Runtime:
     def _account(self, report: Report, switch: PendingSwitch | None, record: CellState) -> None:
         m = self.metrics
         before, now = self.counts, report.counts
+        # Wherever the core was held up (asleep, draining commands, in the tick), the next
+        # tick starts that much later; across dropped reports the interval is unknown.
+        if now["ticks"] - before["ticks"] == 1 and self._last_started is not None:
+            m.tick_interval.observe(report.started - self._last_started)
+        self._last_started = report.started
         m.ticks.inc(now["ticks"] - before["ticks"])
         m.late_ticks.inc(now["late"] - before["late"])
         if now["missed"] > before["missed"]:

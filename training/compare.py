@@ -47,7 +47,7 @@ def _task(
 ) -> str:
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     if redeploy_from is not None:
-        redeploy_one(algorithm, seed, Path(redeploy_from), Path(out_dir))
+        redeploy_one(algorithm, seed, Path(redeploy_from), Path(out_dir), budget)
     else:
         run_one(algorithm, seed, budget, Path(out_dir), overrides=overrides)
     return f"{algorithm}/{seed}"
@@ -151,10 +151,11 @@ def run_commits(results: Sequence[dict[str, Any]]) -> list[str]:
     return _tally([r.get("code_commit") or "commit not recorded" for r in results])
 
 
-def redeployed_from(results: Sequence[dict[str, Any]]) -> list[str]:
-    """For runs deployed again on another cell (training.redeploy): the source's commits, with how many runs each."""
+def redeployed_on(results: Sequence[dict[str, Any]]) -> list[str]:
+    """For runs deployed again without training (training.redeploy): the code and CPU of that
+    evaluation, with how many runs each."""
     again = [r["redeployed"] for r in results if "redeployed" in r]
-    return _tally([r.get("source_code_commit") or "commit not recorded" for r in again])
+    return _tally([f"{r['code_commit']} on {r['machine'].get('cpu', '?')}" for r in again])
 
 
 def load_results(out_dir: Path) -> list[dict[str, Any]]:
@@ -408,10 +409,10 @@ def write_tables(summary: dict[str, Any], out_dir: Path, header: dict[str, Any])
         f"Code of the runs: {'; '.join(header.get('run_commits') or ['not recorded'])}  ",
         *(
             [
-                "Trained by an earlier comparison and deployed again on the cell of the code above "
-                f"(training/redeploy.py); that comparison's code: {'; '.join(header['redeployed_from'])}  "
+                "Deployed again without training, on the test seeds, with the cell of "
+                f"(training/redeploy.py): {'; '.join(header['redeployed_on'])}  "
             ]
-            if header.get("redeployed_from")
+            if header.get("redeployed_on")
             else []
         ),
         f"Generated: {header['generated']}  ",
@@ -590,7 +591,7 @@ def compare(
         "overrides": dict(overrides or {}),
         "run_machines": run_machines(results),
         "run_commits": run_commits(results),
-        "redeployed_from": redeployed_from(results),
+        "redeployed_on": redeployed_on(results),
     }
     summary["header"] = header
     summary["bars"] = [b.to_dict() for b in judge(summary)]

@@ -3,9 +3,11 @@
 A fix to the cell made after a comparison started (docs/training.md) leaves what the runs
 learned as it is, but can change how the policies they deploy fare. For each (algorithm,
 seed) this rebuilds the run's deployment rule from what the run stored (APO-MORL's run.json
-and snapshots, an evolutionary front's npz, the scripted controller), checks that it deploys
-at every preference the policy the source raw file names, evaluates it with that file's
-protocol and seeds on this checkout's cell, and writes a raw file of the same format.
+and snapshots, an evolutionary front's npz, the scripted controller), checks that it holds as
+many policies as the source raw file says and deploys at every preference the one it names,
+evaluates it with that file's protocol and seeds on this checkout's cell, and writes a raw
+file of the same format: the training's record (machine, commit, cost) stays the source's,
+and `redeployed` says where, on what code and machine, it was measured again.
 `apo-morl compare --redeploy-from SOURCE --out DIR` does this for the missing pairs and then
 builds the tables, so both cells' tables come from one code path.
 """
@@ -55,12 +57,28 @@ def deploy_rule(algorithm: str, runs_dir: Path, seed: int) -> Callable[[NDArray[
     )
 
 
-def redeploy_one(algorithm: str, seed: int, source: Path, out_dir: Path) -> dict[str, Any]:
+def deploy_count(algorithm: str, runs_dir: Path, seed: int) -> int | None:
+    """How many policies the run directory can deploy (None for the scripted controller's one)."""
+    if algorithm in ("apo-morl", "apo-morl-utility"):
+        run = json.loads((runs_dir / "apo-morl" / f"seed{seed}" / "run.json").read_text())
+        return len(run["archive"])
+    if algorithm in ("nsga2", "spea2", "moead"):
+        from training.baselines.evolutionary import front_path
+
+        with np.load(front_path(runs_dir / algorithm / f"seed{seed}", algorithm)) as front:
+            return len(front["selected"])
+    return None
+
+
+def redeploy_one(algorithm: str, seed: int, source: Path, out_dir: Path, budget: str | None = None) -> dict[str, Any]:
     """SOURCE's (algorithm, seed) evaluated again on this cell; written to OUT/raw/ like a run's raw file."""
     src_path = source / "raw" / f"{algorithm}_seed{seed}.json"
     if not src_path.exists():
         raise RedeployError(f"{src_path} is missing: {algorithm} seed {seed} has not finished in {source}")
     src: dict[str, Any] = json.loads(src_path.read_text())
+    if budget is not None and str(src["budget"]) != budget:
+        wanted = src["budget"]
+        raise RedeployError(f"{src_path} ran on the {wanted} budget, not {budget}: give --budget {wanted}")
     try:
         deploy = deploy_rule(algorithm, source / "runs", seed)
     except FileNotFoundError as exc:
@@ -83,6 +101,11 @@ def redeploy_one(algorithm: str, seed: int, source: Path, out_dir: Path) -> dict
             f"{algorithm} seed {seed}: the rebuilt rule deploys {new} at preference {i}, the source {old} "
             f"({len(differ)} of {len(labels)} differ): its run directory is not the run behind {src_path}"
         )
+    if deploy_count(algorithm, source / "runs", seed) not in (None, src["n_policies"]):
+        raise RedeployError(
+            f"{algorithm} seed {seed}: its run directory holds another number of policies than the "
+            f"{src['n_policies']} of {src_path}: it is not the run behind that file"
+        )
     cell_config = cell_config_for(src["budget"])
     t0 = time.perf_counter()
     front = evaluate_front(deploy, proto, cell_config)
@@ -91,12 +114,12 @@ def redeploy_one(algorithm: str, seed: int, source: Path, out_dir: Path) -> dict
         "eval_wall_s": time.perf_counter() - t0,
         "metrics": front_metrics(front, MC_SAMPLES),
         "front": front_record(front),
-        "code_commit": code_commit(),
+        # machine, code_commit, train_wall_s, info and hv_curve stay the source's: the training's.
         "cell_config_hash": cell_config.config_hash(),
         "redeployed": {
             "source": str(src_path),
-            "evaluated_on": machine_info(),
-            "source_code_commit": src.get("code_commit"),
+            "code_commit": code_commit(),
+            "machine": machine_info(),
             "source_cell_config_hash": src.get("cell_config_hash"),
             "source_collisions": int(np.sum(src["front"]["collisions"])),
             "source_hypervolume": src["metrics"]["hypervolume"],

@@ -19,6 +19,7 @@ import pytest
 from prometheus_client.parser import text_string_to_metric_families
 
 from policy_store.synthetic import build_archive
+from service.metrics import BUCKETS
 from sim_client.config import CellConfig
 from sim_client.layout import layouts_dict
 
@@ -36,12 +37,14 @@ PASSWORDS = {
 }
 #: Seconds for a service to become ready; raise it on a machine that is busy with other work.
 START_TIMEOUT = float(os.environ.get("APO_TEST_START_TIMEOUT", "90"))
-# How late a tick may start before a test blames its input for holding the loop up. The core
-# is a SCHED_FIFO process of its own, so a request cannot take its CPU; what is left on a VM is
-# the host taking the vCPU. With both cores loaded and no request at all, 69 of 4 712 ticks
-# (240 s) started 50-100 ms late, none later, and the loop missed 117 deadlines: so a test
-# cannot ask for zero misses, but input that held the loop up longer shows as one tick that late.
-STALL_S = 0.1
+# How long the loop may be away from its grid before a test blames its input for holding it
+# up. The core is a SCHED_FIFO process of its own, so a request cannot take its CPU; what is
+# left on a VM is the host taking the vCPU. With both cores loaded and no request at all, the
+# loop missed 38 deadlines in 240 s; 38 of 4 791 intervals between two ticks' starts were
+# 100-250 ms and none longer (apo_tick_interval_seconds, 2026-12-25). So a test cannot ask for
+# zero misses, but input that held the loop up, wherever in the loop, shows as a longer interval.
+STALL_S = 0.25
+assert STALL_S in BUCKETS, "stalled_ticks reads the histogram's bucket at STALL_S"
 
 
 def free_port() -> int:
@@ -164,13 +167,13 @@ class Service:
         return total
 
     def stalled_ticks(self) -> float:
-        """Ticks so far that started more than STALL_S after their deadline (the loop's lateness histogram)."""
+        """Intervals between consecutive ticks' starts so far that were longer than STALL_S."""
         auth = {"Authorization": f"Bearer {self.key('viewer')}"}
         text = httpx.get(f"{self.url}/metrics", headers=auth, timeout=5.0).text  # one scrape: both counts agree
-        (family,) = (f for f in text_string_to_metric_families(text) if f.name == "apo_tick_lateness_seconds")
+        (family,) = (f for f in text_string_to_metric_families(text) if f.name == "apo_tick_interval_seconds")
         samples = {(s.name, s.labels.get("le")): s.value for s in family.samples}
-        ticks = samples[("apo_tick_lateness_seconds_count", None)]
-        return ticks - samples[("apo_tick_lateness_seconds_bucket", str(STALL_S))]
+        intervals = samples[("apo_tick_interval_seconds_count", None)]
+        return intervals - samples[("apo_tick_interval_seconds_bucket", str(STALL_S))]
 
     def wait_ticks(self, n: int, timeout: float = 30.0) -> None:
         start = self.metric("apo_ticks_total")

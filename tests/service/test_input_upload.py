@@ -2,8 +2,8 @@
 
 Bombs, a 200 000-file tar, a truncated gzip, path traversal, links and a FIFO, as tar(.gz)
 and zip. After each: the active archive is unchanged, the staging and archive directories
-hold what they held before, the refusal is audited, and no tick of the control loop started
-more than STALL_S late (tests/service/conftest.py says why that bound and not zero misses).
+hold what they held before, the refusal is audited, and the control loop was never held up
+for more than STALL_S (tests/service/conftest.py says why that bound and not zero misses).
 The limits are lowered for the module's service (24 MiB expanded, 16 MiB a file), so the bombs
 stay small to build; the file count keeps its default of 1000.
 """
@@ -199,9 +199,9 @@ def test_hostile_upload_is_refused_quickly_and_leaves_nothing(
         detail = r.json()["detail"][0]
         assert detail["loc"] == ["body", "archive"] and detail["type"] == kind, detail
         assert c.get("/api/v1/archive").json() == before
-        svc.wait_ticks(5)  # a tick stalled by the upload would show up as missed by now
+        svc.wait_ticks(5)  # a hold-up by the upload has ended in a tick's start by now
         missed = c.get("/api/v1/status").json()["loop"]["missed"] - missed
-        assert svc.stalled_ticks() == stalls, f"{name}: a tick started over {STALL_S} s late ({missed} missed)"
+        assert svc.stalled_ticks() == stalls, f"{name}: the loop was held up over {STALL_S} s ({missed} missed)"
         rec = c.get("/api/v1/audit", params={"action": "upload_refused", "limit": 1}).json()["records"][0]
     assert rec["new"] == f"{name}.bin" and rec["detail"].startswith(f"{kind}:"), rec
     assert rec["actor"] == "admin-key" and rec["role"] == "admin"

@@ -20,7 +20,7 @@ COMPARE = [
     "apo_morl",
     "compare",
     "--algos",
-    "apo-morl,scripted,nsga2",
+    "apo-morl,apo-morl-utility,scripted,nsga2",
     "--seeds",
     "2",
     "--budget",
@@ -44,7 +44,7 @@ def _compare(out: Path, *extra: str) -> subprocess.CompletedProcess[str]:
 def test_compare_local_pool(tmp_path: Path) -> None:
     res = _compare(tmp_path)
     assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-4000:]
-    assert len(list((tmp_path / "raw").glob("*.json"))) == 6
+    assert len(list((tmp_path / "raw").glob("*.json"))) == 8
     md = (tmp_path / "results.md").read_text()
     assert "| apo-morl | 2 |" in md and "Mann-Whitney" in md and "Cohen's d" in md
     assert "apo-morl serves" in md and "with snapshot 0" in md
@@ -57,7 +57,7 @@ def test_compare_local_pool(tmp_path: Path) -> None:
     assert "| apo-morl | mean utility >= spea2's | spea2 not compared | not judged |" in md
     assert "| apo-morl | 10 training seeds | 2 | **missed** |" in md
     rows = list(csv.DictReader((tmp_path / "results.csv").open()))
-    assert {r["algorithm"] for r in rows} == {"apo-morl", "scripted", "nsga2"}
+    assert {r["algorithm"] for r in rows} == {"apo-morl", "apo-morl-utility", "scripted", "nsga2"}
     for png in ("hv_boxplot.png", "convergence.png", "front_projections.png", "parallel_coordinates.png"):
         assert (tmp_path / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     # A second call finds every run done and only rebuilds the tables.
@@ -76,8 +76,9 @@ def test_compare_local_pool(tmp_path: Path) -> None:
     for src in sorted((tmp_path / "raw").glob("*.json")):
         old, new = json.loads(src.read_text()), json.loads((redeployed / "raw" / src.name).read_text())
         assert new["front"]["labels"] == old["front"]["labels"] and new["front"]["points"] == old["front"]["points"]
-        assert new["redeployed"]["source"] == str(src) and new["train_wall_s"] == old["train_wall_s"]
-    assert "deployed again on the cell of the code above" in (redeployed / "results.md").read_text()
+        assert new["redeployed"]["source"] == str(src) and new["redeployed"]["code_commit"]
+        assert all(new[k] == old[k] for k in ("code_commit", "machine", "train_wall_s", "info"))
+    assert "Deployed again without training" in (redeployed / "results.md").read_text()
     # A source whose run directory deploys another policy than its raw file names is refused.
     raw = json.loads((tmp_path / "raw" / "nsga2_seed0.json").read_text())
     raw["front"]["labels"][1] = "individual99"
@@ -93,6 +94,9 @@ def test_redeploy_refuses_what_it_cannot_rebuild(tmp_path: Path) -> None:
         deploy_rule("ppo", tmp_path / "src" / "runs", 0)
     with pytest.raises(RedeployError, match="spea2 seed 3 has not finished"):
         redeploy_one("spea2", 3, tmp_path / "src", tmp_path / "out")
+    (tmp_path / "src" / "raw" / "scripted_seed0.json").write_text(json.dumps({"budget": "smoke"}))
+    with pytest.raises(RedeployError, match="ran on the smoke budget, not small: give --budget smoke"):
+        redeploy_one("scripted", 0, tmp_path / "src", tmp_path / "out", "small")
     res = subprocess.run(
         [*COMPARE[:-1], str(tmp_path / "out"), "--redeploy-from", str(tmp_path / "src"), "--algos", "scripted,ppo"],
         capture_output=True,
