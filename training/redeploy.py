@@ -10,13 +10,20 @@ file of the same format: the training's record (machine, commit, cost) stays the
 and `redeployed` says where, on what code and machine, it was measured again.
 `apo-morl compare --redeploy-from SOURCE --out DIR` does this for the missing pairs and then
 builds the tables, so both cells' tables come from one code path.
+
+A comparison's run directories hold checkpoints of 60 MB a run; what redeploying needs is
+a few hundred kB. `python -m training.redeploy keep SOURCE DEST` copies the raw files and
+just that (run.json and the learned snapshots of each APO-MORL run, each evolutionary
+front) into DEST/raw and DEST/kept, so that DEST, committed, can be deployed again by anyone.
 """
 
 from __future__ import annotations
 
+import argparse
 import json
+import shutil
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -30,6 +37,8 @@ from training.runs import MC_SAMPLES, cell_config_for, front_record, json_defaul
 
 #: What each algorithm keeps of a finished run that its deployment rule can be rebuilt from.
 REDEPLOYABLE = ("scripted", "apo-morl", "apo-morl-utility", "nsga2", "spea2", "moead")
+#: Where `keep` puts the deployment inputs (not runs/: that name is ignored by git, checkpoints and all).
+KEPT = "kept"
 
 
 class RedeployError(RuntimeError):
@@ -57,6 +66,11 @@ def deploy_rule(algorithm: str, runs_dir: Path, seed: int) -> Callable[[NDArray[
     )
 
 
+def run_dirs(source: Path) -> Path:
+    """SOURCE/runs (a comparison's own run directories), or else SOURCE/kept (`keep`'s copy)."""
+    return source / "runs" if (source / "runs").is_dir() else source / KEPT
+
+
 def deploy_count(algorithm: str, runs_dir: Path, seed: int) -> int | None:
     """How many policies the run directory can deploy (None for the scripted controller's one)."""
     if algorithm in ("apo-morl", "apo-morl-utility"):
@@ -80,9 +94,10 @@ def redeploy_one(algorithm: str, seed: int, source: Path, out_dir: Path, budget:
         wanted = src["budget"]
         raise RedeployError(f"{src_path} ran on the {wanted} budget, not {budget}: give --budget {wanted}")
     try:
-        deploy = deploy_rule(algorithm, source / "runs", seed)
+        deploy = deploy_rule(algorithm, run_dirs(source), seed)
     except FileNotFoundError as exc:
-        raise RedeployError(f"{algorithm} seed {seed}: {exc} (the run directories are kept under SOURCE/runs)") from exc
+        where = "SOURCE/runs, or SOURCE/kept after `python -m training.redeploy keep`"
+        raise RedeployError(f"{algorithm} seed {seed}: {exc} (run directories are read from {where})") from exc
     proto = EvalProtocol(n_preferences=src["protocol"]["n_preferences"], episodes=src["protocol"]["episodes"])
     if list(proto.episode_seeds()) != src["protocol"]["seeds"]:
         raise RedeployError(
@@ -101,7 +116,7 @@ def redeploy_one(algorithm: str, seed: int, source: Path, out_dir: Path, budget:
             f"{algorithm} seed {seed}: the rebuilt rule deploys {new} at preference {i}, the source {old} "
             f"({len(differ)} of {len(labels)} differ): its run directory is not the run behind {src_path}"
         )
-    if deploy_count(algorithm, source / "runs", seed) not in (None, src["n_policies"]):
+    if deploy_count(algorithm, run_dirs(source), seed) not in (None, src["n_policies"]):
         raise RedeployError(
             f"{algorithm} seed {seed}: its run directory holds another number of policies than the "
             f"{src['n_policies']} of {src_path}: it is not the run behind that file"
@@ -129,3 +144,54 @@ def redeploy_one(algorithm: str, seed: int, source: Path, out_dir: Path, budget:
     raw.parent.mkdir(parents=True, exist_ok=True)
     raw.write_text(json.dumps(result, indent=2, default=json_default))
     return result
+
+
+def keep(source: Path, dest: Path) -> list[Path]:
+    """Copy SOURCE's raw files and what redeploying them needs into DEST; returns the files written."""
+    import torch
+
+    from training.baselines.evolutionary import front_path
+    from training.interface import run_constants
+
+    written: list[Path] = []
+
+    def copy(src: Path, to: Path) -> None:
+        to.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(src, to)
+        written.append(to)
+
+    for raw in sorted((source / "raw").glob("*.json")):
+        r = json.loads(raw.read_text())
+        algorithm, seed = r["algorithm"], int(r["seed"])
+        if algorithm not in REDEPLOYABLE:
+            continue
+        copy(raw, dest / "raw" / raw.name)
+        run_dir, kept = source / "runs" / algorithm / f"seed{seed}", dest / KEPT / algorithm / f"seed{seed}"
+        if algorithm == "apo-morl":
+            run = json.loads((run_dir / "run.json").read_text())
+            copy(run_dir / "run.json", kept / "run.json")
+            # Set points deploy from run.json's exact constants; only learned actors need weights.
+            learned = {int(e["snapshot"]) for e in run["archive"]} - set(run_constants(run))
+            snapshots = torch.load(run_dir / "snapshots.pt", weights_only=True)
+            kept.mkdir(parents=True, exist_ok=True)
+            torch.save({k: v for k, v in snapshots.items() if int(k) in learned}, kept / "snapshots.pt")
+            written.append(kept / "snapshots.pt")
+        elif algorithm in ("nsga2", "spea2", "moead"):
+            copy(front_path(run_dir, algorithm), front_path(kept, algorithm))
+    return written
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description="Keep what deploying a comparison's runs again needs (training.redeploy).")
+    sub = ap.add_subparsers(dest="command", required=True)
+    k = sub.add_parser("keep", help="copy SOURCE's raw files and the deployment inputs of its runs into DEST")
+    k.add_argument("source", type=Path, help="a compare --out directory with raw/ and runs/")
+    k.add_argument("dest", type=Path, help="where to put them (e.g. docs/results/compare_small)")
+    args = ap.parse_args(argv)
+    files = keep(args.source, args.dest)
+    size = sum(f.stat().st_size for f in files)
+    print(f"kept {len(files)} files, {size / 1e6:.1f} MB, in {args.dest}")
+
+
+if __name__ == "__main__":
+    main()

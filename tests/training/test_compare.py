@@ -10,8 +10,9 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
-from training.redeploy import RedeployError, deploy_rule, redeploy_one
+from training.redeploy import RedeployError, deploy_rule, keep, redeploy_one
 
 #: The smoke comparison of these tests, up to its --out directory.
 COMPARE = [
@@ -63,10 +64,19 @@ def test_compare_local_pool(tmp_path: Path) -> None:
     # A second call finds every run done and only rebuilds the tables.
     again = _compare(tmp_path)
     assert again.returncode == 0
-    # Deployed again without training, on the same cell: every front exactly as measured.
+    # Deployed again without training, on the same cell, from the kept inputs alone (run.json,
+    # learned snapshots, fronts; no checkpoints): every front exactly as measured.
+    kept = tmp_path / "kept"
+    written = keep(tmp_path, kept)
+    assert not list(kept.rglob("checkpoint.pt")) and len(list((kept / "raw").glob("*.json"))) == 8
+    assert kept / "kept" / "nsga2" / "seed1" / "nsga2_front.npz" in written and not (kept / "runs").exists()
+    run = json.loads((kept / "kept" / "apo-morl" / "seed0" / "run.json").read_text())
+    snapshots = torch.load(kept / "kept" / "apo-morl" / "seed0" / "snapshots.pt", weights_only=True)
+    learned = {e["snapshot"] for e in run["archive"]} - {int(k) for k in run["constants"]}
+    assert {int(k) for k in snapshots} == learned  # set points deploy from run.json's constants
     redeployed = tmp_path / "redeployed"
     res = subprocess.run(
-        [*COMPARE[:-1], str(redeployed), "--no-progress", "--redeploy-from", str(tmp_path)],
+        [*COMPARE[:-1], str(redeployed), "--no-progress", "--redeploy-from", str(kept)],
         capture_output=True,
         text=True,
         timeout=900,
@@ -76,7 +86,7 @@ def test_compare_local_pool(tmp_path: Path) -> None:
     for src in sorted((tmp_path / "raw").glob("*.json")):
         old, new = json.loads(src.read_text()), json.loads((redeployed / "raw" / src.name).read_text())
         assert new["front"]["labels"] == old["front"]["labels"] and new["front"]["points"] == old["front"]["points"]
-        assert new["redeployed"]["source"] == str(src) and new["redeployed"]["code_commit"]
+        assert new["redeployed"]["source"] == str(kept / "raw" / src.name) and new["redeployed"]["code_commit"]
         assert all(new[k] == old[k] for k in ("code_commit", "machine", "train_wall_s", "info"))
     assert "Deployed again without training" in (redeployed / "results.md").read_text()
     # A source whose run directory deploys another policy than its raw file names is refused.

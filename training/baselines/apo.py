@@ -119,10 +119,10 @@ def make_deploy(
     weights = np.array([e["weights"] for e in entries])
     means = np.array([e["mean"] for e in entries])
     exact = dict(constants or {})
-    policies: dict[int, TorchPolicy | ConstantPolicy] = {}
+    # A set point needs no snapshot (a kept run holds only its learned ones: training.redeploy).
+    policies: dict[int, TorchPolicy | ConstantPolicy] = {int(k): ConstantPolicy(a) for k, a in exact.items()}
     for sid, sd in snapshots.items():
-        if int(sid) in exact:
-            policies[int(sid)] = ConstantPolicy(exact[int(sid)])
+        if int(sid) in policies:
             continue
         actor = Actor(tuple(hidden))
         actor.load_state_dict({k: torch.as_tensor(v) for k, v in sd.items()})
