@@ -15,6 +15,7 @@ HISTOGRAMS: Final = frozenset(
         "apo_inference_warm_seconds",
         "apo_tick_compute_seconds",
         "apo_tick_lateness_seconds",
+        "apo_tick_interval_seconds",
         "apo_switch_latency_seconds",
         "apo_halt_latency_seconds",
         "apo_http_request_seconds",
