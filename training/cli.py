@@ -239,6 +239,7 @@ def compare(
     _need_train_extra()
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     from training.algorithms import ALGORITHMS
+    from training.compare import NoResultsError
     from training.compare import compare as run_compare
 
     names = list(ALGO_NAMES) if algos == "all" else [a.strip() for a in algos.split(",") if a.strip()]
@@ -267,21 +268,25 @@ def compare(
                 param_hint="--algos",
             )
     command = "apo-morl " + " ".join(shlex.quote(a) for a in sys.argv[1:])
-    summary = run_compare(
-        names,
-        list(range(seeds)),
-        budget,
-        out,
-        workers,
-        ray_address,
-        ray,
-        command,
-        progress,
-        rescore,
-        overrides,
-        run,
-        redeploy_from,
-    )
+    try:
+        summary = run_compare(
+            names,
+            list(range(seeds)),
+            budget,
+            out,
+            workers,
+            ray_address,
+            ray,
+            command,
+            progress,
+            rescore,
+            overrides,
+            run,
+            redeploy_from,
+        )
+    except NoResultsError as exc:
+        console.print(f"[red]{exc}")
+        raise typer.Exit(1) from exc
     for algo, row in sorted(summary["algorithms"].items(), key=lambda kv: -kv[1]["hv_mean"]):
         console.print(f"{algo:10s} HV {row['hv_mean']:.4f} ± {row['hv_std']:.4f}  EUM {row['eum_mean']:.4f}")
     console.print(f"tables and plots in {out}/ (results.md, results.csv, *.png)")

@@ -37,6 +37,10 @@ REFERENCE = "apo-morl"
 BASELINE = "scripted"
 
 
+class NoResultsError(RuntimeError):
+    """Nothing to tabulate: none of the runs asked for has a raw file."""
+
+
 def _task(
     algorithm: str,
     seed: int,
@@ -91,6 +95,15 @@ def run_all(
     With `redeploy_from`, a run is not trained but the source comparison's run deployed again
     on this checkout's cell (training.redeploy)."""
     queue: list[Task] = [(a, s) for s in seeds for a in algorithms if not raw_path(out_dir, a, s).exists()]
+    if redeploy_from is not None:
+        # An unfinished source comparison: deploy again what it has, and say what it lacks.
+        lacking = [t for t in queue if not raw_path(redeploy_from, *t).exists()]
+        if lacking:
+            names = ", ".join(f"{a}/{s}" for a, s in lacking)
+            log.warning(
+                "%s has not finished %d of the runs asked for; left out: %s", redeploy_from, len(lacking), names
+            )
+        queue = [t for t in queue if t not in lacking]
     if not queue:
         return
     from tqdm import tqdm
@@ -580,6 +593,8 @@ def compare(
     if run_missing:
         run_all(algorithms, seeds, budget, out_dir, workers, ray_address, use_ray, progress, overrides, redeploy_from)
     results = [r for r in load_results(out_dir) if r["algorithm"] in algorithms and r["seed"] in seeds]
+    if not results:
+        raise NoResultsError(f"no finished runs of {', '.join(algorithms)} in {out_dir / 'raw'}: no tables to write")
     summary = summarise(results)
     header = {
         "budget": budget,

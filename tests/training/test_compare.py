@@ -115,6 +115,17 @@ def test_redeploy_refuses_what_it_cannot_rebuild(tmp_path: Path) -> None:
         check=False,
     )
     assert res.returncode == 2 and "ppo cannot be deployed again without training" in res.stdout + res.stderr
+    # Runs the source has not finished are left out, by name; with none left there is nothing to tabulate.
+    (tmp_path / "src" / "raw" / "scripted_seed0.json").unlink()
+    res = subprocess.run(
+        [*COMPARE[:-1], str(tmp_path / "out"), "--redeploy-from", str(tmp_path / "src"), "--algos", "scripted"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=False,
+    )
+    assert "has not finished 2 of the runs asked for; left out: scripted/0, scripted/1" in res.stderr
+    assert res.returncode == 1 and "no finished runs of scripted" in res.stdout, res.stdout + res.stderr[-3000:]
 
 
 def test_no_run_writes_interim_tables_from_the_finished_runs_only(tmp_path: Path) -> None:
