@@ -17,6 +17,7 @@ import multiprocessing as mp
 import os
 import platform
 import time
+from collections import Counter
 from collections.abc import Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from pathlib import Path
@@ -145,10 +146,7 @@ def run_all(
 
 def _tally(names: Sequence[str]) -> list[str]:
     """'name: n runs' for each distinct name, sorted."""
-    counts: dict[str, int] = {}
-    for name in names:
-        counts[name] = counts.get(name, 0) + 1
-    return [f"{name}: {n} runs" for name, n in sorted(counts.items())]
+    return [f"{name}: {n} runs" for name, n in sorted(Counter(names).items())]
 
 
 def run_machines(results: Sequence[dict[str, Any]]) -> list[str]:

@@ -14,26 +14,29 @@ import torch
 
 from training.redeploy import RedeployError, deploy_rule, keep, redeploy_one
 
-#: The smoke comparison of these tests, up to its --out directory.
-COMPARE = [
-    sys.executable,
-    "-m",
-    "apo_morl",
-    "compare",
-    "--algos",
-    "apo-morl,apo-morl-utility,scripted,nsga2",
-    "--seeds",
-    "2",
-    "--budget",
-    "smoke",
-    "--out",
-    "OUT",
-]
+#: The algorithms of these tests' smoke comparison.
+ALGOS = "apo-morl,apo-morl-utility,scripted,nsga2"
 
 
-def _compare(out: Path, *extra: str) -> subprocess.CompletedProcess[str]:
+def _compare(out: Path, *extra: str, algos: str = ALGOS) -> subprocess.CompletedProcess[str]:
+    """`apo-morl compare` on the smoke budget, 2 seeds, into `out`."""
     return subprocess.run(
-        [*COMPARE[:-1], str(out), "--no-progress", *extra],
+        [
+            sys.executable,
+            "-m",
+            "apo_morl",
+            "compare",
+            "--algos",
+            algos,
+            "--seeds",
+            "2",
+            "--budget",
+            "smoke",
+            "--out",
+            str(out),
+            "--no-progress",
+            *extra,
+        ],
         capture_output=True,
         text=True,
         timeout=1800,
@@ -75,13 +78,7 @@ def test_compare_local_pool(tmp_path: Path) -> None:
     learned = {e["snapshot"] for e in run["archive"]} - {int(k) for k in run["constants"]}
     assert {int(k) for k in snapshots} == learned  # set points deploy from run.json's constants
     redeployed = tmp_path / "redeployed"
-    res = subprocess.run(
-        [*COMPARE[:-1], str(redeployed), "--no-progress", "--redeploy-from", str(kept)],
-        capture_output=True,
-        text=True,
-        timeout=900,
-        check=False,
-    )
+    res = _compare(redeployed, "--redeploy-from", str(kept))
     assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-4000:]
     for src in sorted((tmp_path / "raw").glob("*.json")):
         old, new = json.loads(src.read_text()), json.loads((redeployed / "raw" / src.name).read_text())
@@ -107,23 +104,11 @@ def test_redeploy_refuses_what_it_cannot_rebuild(tmp_path: Path) -> None:
     (tmp_path / "src" / "raw" / "scripted_seed0.json").write_text(json.dumps({"budget": "smoke"}))
     with pytest.raises(RedeployError, match="ran on the smoke budget, not small: give --budget smoke"):
         redeploy_one("scripted", 0, tmp_path / "src", tmp_path / "out", "small")
-    res = subprocess.run(
-        [*COMPARE[:-1], str(tmp_path / "out"), "--redeploy-from", str(tmp_path / "src"), "--algos", "scripted,ppo"],
-        capture_output=True,
-        text=True,
-        timeout=300,
-        check=False,
-    )
+    res = _compare(tmp_path / "out", "--redeploy-from", str(tmp_path / "src"), algos="scripted,ppo")
     assert res.returncode == 2 and "ppo cannot be deployed again without training" in res.stdout + res.stderr
     # Runs the source has not finished are left out, by name; with none left there is nothing to tabulate.
     (tmp_path / "src" / "raw" / "scripted_seed0.json").unlink()
-    res = subprocess.run(
-        [*COMPARE[:-1], str(tmp_path / "out"), "--redeploy-from", str(tmp_path / "src"), "--algos", "scripted"],
-        capture_output=True,
-        text=True,
-        timeout=300,
-        check=False,
-    )
+    res = _compare(tmp_path / "out", "--redeploy-from", str(tmp_path / "src"), algos="scripted")
     assert "has not finished 2 of the runs asked for; left out: scripted/0, scripted/1" in res.stderr
     assert res.returncode == 1 and "no finished runs of scripted" in res.stdout, res.stdout + res.stderr[-3000:]
 
