@@ -9,7 +9,7 @@ from pathlib import Path
 
 import httpx
 
-from tests.service.conftest import start_service
+from tests.service.conftest import STALL_S, start_service
 
 
 def _alive(pid: int) -> bool:
@@ -42,6 +42,14 @@ def test_the_loop_runs_in_a_process_of_its_own_with_the_scheduler_it_reports(tmp
             assert int(f.read().rsplit(")", 1)[1].split()[1]) == svc.proc.pid  # its parent is the service
         fifo = os.sched_getscheduler(pid) == os.SCHED_FIFO
         assert core["scheduler"].startswith("SCHED_FIFO" if fifo else "SCHED_OTHER"), core
+        # The stall count that the hostile-input tests hold at zero does see a held-up loop.
+        svc.wait_ticks(5)
+        stalls = svc.stalled_ticks()
+        os.kill(pid, signal.SIGSTOP)
+        time.sleep(2 * STALL_S)
+        os.kill(pid, signal.SIGCONT)
+        svc.wait_ticks(5)
+        assert svc.stalled_ticks() >= stalls + 1
     finally:
         svc.stop()
     assert _wait(lambda: not _alive(pid), 5.0), "the core outlived a clean stop"
