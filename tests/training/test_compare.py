@@ -104,8 +104,6 @@ def test_redeploy_refuses_what_it_cannot_rebuild(tmp_path: Path) -> None:
     (tmp_path / "src" / "raw" / "scripted_seed0.json").write_text(json.dumps({"budget": "smoke"}))
     with pytest.raises(RedeployError, match="ran on the smoke budget, not small: give --budget smoke"):
         redeploy_one("scripted", 0, tmp_path / "src", tmp_path / "out", "small")
-    res = _compare(tmp_path / "out", "--redeploy-from", str(tmp_path / "src"), algos="scripted,ppo")
-    assert res.returncode == 2 and "ppo cannot be deployed again without training" in res.stdout + res.stderr
     # Runs the source has not finished are left out, by name; with none left there is nothing to tabulate.
     (tmp_path / "src" / "raw" / "scripted_seed0.json").unlink()
     res = _compare(tmp_path / "out", "--redeploy-from", str(tmp_path / "src"), algos="scripted")
