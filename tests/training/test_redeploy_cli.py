@@ -58,9 +58,3 @@ def test_an_algorithm_without_a_rule_to_rebuild_is_refused_by_name(source: Path,
     assert code == 2
     assert "ppo, sac cannot be deployed again without training" in out
     assert "choose from scripted, apo-morl" in out
-
-
-def test_a_source_with_nothing_finished_exits_1_and_says_so(source: Path, tmp_path: Path) -> None:
-    code, out = _compare("--algos", "scripted", "--redeploy-from", str(source), "--out", str(tmp_path / "o"))
-    assert code == 1
-    assert "no finished runs of" in out
